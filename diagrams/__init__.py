@@ -1,0 +1,1 @@
+"""Builders that read like the block diagram: scenario, station, controller, trial, CLI."""

@@ -1,0 +1,111 @@
+"""The ``craniodrill`` command line. It only parses arguments and calls ``diagrams``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import craniodrill  # noqa: F401  (pydrake and cv2 before torch)
+from craniodrill.diagrams.scenario import ScenarioError, default_scenario_yaml, load_scenario
+
+EXIT_USAGE = 2
+
+
+def _add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenario", metavar="FILE", help="scenario YAML (default: the embedded default)"
+    )
+    parser.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+        help="override one scenario key, e.g. --set planner.plane_fit=false (repeatable)",
+    )
+
+
+def _make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="craniodrill",
+        description="Autonomous cranial-window drilling: simulate, inspect and run the "
+        "Drake diagram. Simulated results describe the project's specimen model, not real "
+        "eggs or mice.",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    simulate = commands.add_parser("simulate", help="run one simulated trial")
+    _add_scenario_arguments(simulate)
+    simulate.add_argument("--out", metavar="DIR", default="runs/latest",
+                          help="output folder for summary.json and logs (default runs/latest)")
+    simulate.add_argument("--meshcat", action="store_true",
+                          help="show the trial in Drake's Meshcat on localhost (real time)")
+    simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    inspect = commands.add_parser("inspect", help="draw the diagram with Graphviz")
+    _add_scenario_arguments(inspect)
+    inspect.add_argument("--hardware", action="store_true",
+                         help="draw the diagram against the hardware (LCM) station")
+    inspect.add_argument("--out", metavar="FILE", required=True,
+                         help="output file: .svg, .png or .dot")
+    inspect.add_argument("--depth", type=int, default=2, help="subsystem depth to draw")
+
+    scenario = commands.add_parser("scenario", help="print the embedded default scenario")
+    scenario.add_argument("--check", metavar="FILE",
+                          help="validate FILE instead and print the merged scenario")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _make_parser().parse_args(argv)
+    try:
+        return _COMMANDS[args.command](args)
+    except ScenarioError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.trial import run_trial
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    if args.quiet:
+        scenario.simulation.progress = False
+    meshcat = None
+    if args.meshcat:
+        from pydrake.geometry import Meshcat, MeshcatParams
+
+        meshcat = Meshcat(MeshcatParams(host="localhost"))
+        print(f"craniodrill: Meshcat at {meshcat.web_url()}", file=sys.stderr)
+    summary = run_trial(scenario, out_dir=Path(args.out), meshcat=meshcat)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.graphviz import DrawError, draw_diagram
+    from craniodrill.diagrams.trial import build_trial
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    trial = build_trial(scenario, hardware=args.hardware)
+    try:
+        path = draw_diagram(trial.diagram, Path(args.out), max_depth=args.depth)
+    except DrawError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    print(path)
+    return 0
+
+
+def _scenario(args: argparse.Namespace) -> int:
+    if args.check is None:
+        print(default_scenario_yaml(), end="")
+        return 0
+    from pydrake.common.yaml import yaml_dump_typed
+
+    print(yaml_dump_typed(load_scenario(args.check)), end="")
+    return 0
+
+
+_COMMANDS = {"simulate": _simulate, "inspect": _inspect, "scenario": _scenario}
+
+if __name__ == "__main__":
+    sys.exit(main())

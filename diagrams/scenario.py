@@ -1,0 +1,255 @@
+"""The scenario: one typed YAML document that holds everything a run needs.
+
+Loaded with ``pydrake.common.yaml.yaml_load_typed`` into the dataclasses below. The
+dataclass defaults *are* the embedded default scenario (``craniodrill simulate`` with no
+``--scenario`` runs it; ``default_scenario_yaml()`` prints it). A scenario file only
+needs the keys it changes; ``--set key.path=value`` overrides single keys after the file.
+
+User errors (a missing file, an unknown key, a wrong type, a value outside its choices)
+raise ``ScenarioError`` whose message is one line naming the file and the key path.
+"""
+
+
+import contextlib
+import dataclasses as dc
+import difflib
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from craniodrill.systems.force_sensor import ForceSensorConfig
+from craniodrill.systems.ik import IkConfig
+from craniodrill.systems.specimen import SpecimenConfig
+from craniodrill.systems.supervisor import SupervisorConfig
+
+
+@dc.dataclass
+class PerceptionConfig:
+    # image | image_force | oracle (ground truth sampled like the camera, for tests).
+    mode: str = "oracle"
+
+
+@dc.dataclass
+class PlannerConfig:
+    plane_fit: bool = True  # online plane fitting (paper Sec. V-C)
+    v_z: float = -6.0e-6  # nominal descent velocity, m/s (negative = down)
+    diameter: float = 0.008  # circle diameter d, m
+    n: int = 320  # trajectory points along the circle
+    m: int = 32  # image progress-bar points along the circle
+    rate_hz: float = 30.0  # planner update rate, Hz
+    stop_fraction: float = 0.8  # stop when this fraction of points ...
+    stop_level: float = 0.85  # ... reach this completion level
+    period_s: float = 16.0  # one turn of the circle, s
+    center: list[float] = dc.field(default_factory=lambda: [0.0, 0.0])  # (x0, y0) in F_R, m
+    # Plane fitting needs touched points that span at least this arc (rad) ...
+    plane_fit_min_arc: float = 1.0
+    # ... and at least this many of them.
+    plane_fit_min_points: int = 8
+
+
+@dc.dataclass
+class StationConfig:
+    servo_bandwidth_hz: float = 15.0  # PD servo natural frequency per joint, Hz
+    servo_damping_ratio: float = 1.0  # PD servo damping ratio
+    # Home posture: the drill tip this high above the circle centre on the nominal
+    # specimen apex, tool axis vertical, m.
+    home_height: float = 0.002
+    # Every joint of the home posture at least this fraction of its range from a limit.
+    home_joint_margin: float = 0.15
+
+
+@dc.dataclass
+class SimulationConfig:
+    max_time_s: float = 1200.0  # simulated time limit of a trial, s
+    # MultibodyPlant discrete time step, s. 4 ms resolves the 15 Hz servo with ~17 steps a
+    # period (SAP's implicit PD is stable at any gain); 1 ms costs 4x the wall time.
+    time_step: float = 0.004
+    progress: bool = True  # show a progress bar on stderr
+    log_lcm: bool = True  # write the run's signals as an LCM log next to the summary
+
+
+@dc.dataclass
+class LcmConfig:
+    url: str = "memq://"  # LCM URL of the hardware station (udpm://...?ttl=0 in the lab)
+    channel_suffix: str = ""  # appended to every channel name
+
+
+@dc.dataclass
+class Scenario:
+    specimen: SpecimenConfig = dc.field(default_factory=SpecimenConfig)
+    perception: PerceptionConfig = dc.field(default_factory=PerceptionConfig)
+    planner: PlannerConfig = dc.field(default_factory=PlannerConfig)
+    simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
+    station: StationConfig = dc.field(default_factory=StationConfig)
+    force: ForceSensorConfig = dc.field(default_factory=ForceSensorConfig)
+    ik: IkConfig = dc.field(default_factory=IkConfig)
+    supervisor: SupervisorConfig = dc.field(default_factory=SupervisorConfig)
+    lcm: LcmConfig = dc.field(default_factory=LcmConfig)
+
+
+# Keys whose values come from a fixed set.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "specimen.kind": ("egg", "mouse"),
+    "perception.mode": ("image", "image_force", "oracle"),
+}
+
+
+class ScenarioError(ValueError):
+    """A user error in a scenario file or override; the message is one line."""
+
+
+def default_scenario_yaml() -> str:
+    """The embedded default scenario as YAML."""
+    return yaml_dump_typed(Scenario())
+
+
+def load_scenario(
+    filename: str | Path | None = None, overrides: typing.Sequence[str] = ()
+) -> Scenario:
+    """Loads the default scenario, then ``filename`` (if any), then ``overrides``.
+
+    Each override is ``key.path=value``; the value is read as YAML and converted to the
+    key's type (``--set planner.v_z=-4e-6``, ``--set planner.plane_fit=false``).
+    """
+    source = str(filename) if filename is not None else "<default scenario>"
+    data: dict[str, Any] = {}
+    if filename is not None:
+        path = Path(filename)
+        if not path.is_file():
+            raise ScenarioError(f"{source}: scenario file not found")
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as error:
+            mark = getattr(error, "problem_mark", None)
+            where = f" (line {mark.line + 1})" if mark is not None else ""
+            raise ScenarioError(f"{source}: not valid YAML{where}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ScenarioError(f"{source}: the top level must be a mapping of sections")
+        data = loaded
+        _check(Scenario, data, "", source)
+    for override in overrides:
+        _apply_override(data, override)
+    try:
+        return yaml_load_typed(schema=Scenario, data=yaml.safe_dump(data), defaults=Scenario())
+    except (RuntimeError, ValueError) as error:  # pragma: no cover - _check catches these
+        raise ScenarioError(f"{source}: {str(error).splitlines()[0]}") from None
+
+
+def _apply_override(data: dict[str, Any], override: str) -> None:
+    where = f"--set {override}"
+    key, sep, text = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"{where}: expected key.path=value")
+    parts = key.split(".")
+    schema: Any = Scenario
+    node = data
+    for depth, part in enumerate(parts):
+        path = ".".join(parts[: depth + 1])
+        fields = {f.name: f for f in dc.fields(schema)} if dc.is_dataclass(schema) else {}
+        if part not in fields:
+            raise ScenarioError(f"{where}: {_unknown_key_message(path, part, fields)}")
+        field_type = _resolved_hints(schema)[part]
+        if depth == len(parts) - 1:
+            value = _parse_override_value(text, field_type, path, where)
+            _check_value(field_type, value, path, where)
+            node[part] = value
+        else:
+            if not dc.is_dataclass(field_type):
+                raise ScenarioError(f"{where}: key '{path}' is not a section")
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ScenarioError(f"{where}: key '{path}' must be a mapping")
+            node, schema = child, field_type
+
+
+def _parse_override_value(text: str, field_type: Any, path: str, where: str) -> Any:
+    if field_type is str:
+        return text
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        raise ScenarioError(f"{where}: key '{path}': value is not valid YAML") from None
+    # YAML 1.1 reads '1e-6' (no dot) as a string; accept it for float keys.
+    if field_type is float and isinstance(value, str):
+        with contextlib.suppress(ValueError):
+            value = float(value)
+    return value
+
+
+def _resolved_hints(schema: type) -> dict[str, Any]:
+    return typing.get_type_hints(schema)
+
+
+def _unknown_key_message(path: str, name: str, fields: dict[str, Any]) -> str:
+    close = difflib.get_close_matches(name, list(fields), n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return f"unknown key '{path}'{hint}"
+
+
+def _check(schema: type, data: dict[str, Any], prefix: str, source: str) -> None:
+    fields = {f.name: f for f in dc.fields(schema)}
+    hints = _resolved_hints(schema)
+    for name, value in data.items():
+        path = f"{prefix}{name}"
+        if name not in fields:
+            raise ScenarioError(f"{source}: {_unknown_key_message(path, str(name), fields)}")
+        _check_value(hints[name], value, path, source)
+
+
+def _type_name(field_type: Any) -> str:
+    names = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
+    if field_type in names:
+        return names[field_type]
+    if typing.get_origin(field_type) is list:
+        return f"a list of {_type_name(typing.get_args(field_type)[0])}"
+    if dc.is_dataclass(field_type):
+        return "a mapping"
+    return str(field_type)
+
+
+def _check_value(field_type: Any, value: Any, path: str, source: str) -> None:
+    def fail(expected: str | None = None) -> typing.NoReturn:
+        expected = expected or _type_name(field_type)
+        raise ScenarioError(f"{source}: key '{path}' expects {expected}, got {value!r}")
+
+    origin = typing.get_origin(field_type)
+    if dc.is_dataclass(field_type):
+        if not isinstance(value, dict):
+            fail()
+        _check(field_type, value, f"{path}.", source)
+    elif origin is list:
+        if not isinstance(value, list):
+            fail()
+        (item_type,) = typing.get_args(field_type)
+        for index, item in enumerate(value):
+            _check_value(item_type, item, f"{path}[{index}]", source)
+    elif origin in (typing.Union, types.UnionType):
+        options = typing.get_args(field_type)
+        if value is None and type(None) in options:
+            return
+        (inner,) = [option for option in options if option is not type(None)]
+        _check_value(inner, value, path, source)
+    elif field_type is bool:
+        if not isinstance(value, bool):
+            fail()
+    elif field_type is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail()
+    elif field_type is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail()
+    elif field_type is str:
+        if not isinstance(value, str):
+            fail()
+        choices = CHOICES.get(path)
+        if choices is not None and value not in choices:
+            fail("one of " + ", ".join(choices))
+    else:  # pragma: no cover - a schema the checker does not know is a bug
+        raise TypeError(f"scenario checker cannot check {field_type} at {path}")

@@ -1,0 +1,1 @@
+"""LCM bridges, camera capture, the force-sensor publisher and the LCM hardware emulator."""

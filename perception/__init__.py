@@ -1,0 +1,1 @@
+"""Torch models, datasets, annotation, training and metrics (no Drake imports here)."""

@@ -1,0 +1,93 @@
+"""Scenario loading: defaults, files, overrides, and one-line errors naming file and key."""
+
+import subprocess
+import sys
+
+import pytest
+
+from craniodrill.diagrams.scenario import (
+    Scenario,
+    ScenarioError,
+    default_scenario_yaml,
+    load_scenario,
+)
+
+
+def test_default_scenario_has_the_design_keys():
+    scenario = load_scenario()
+    assert scenario == Scenario()
+    assert scenario.specimen.kind == "egg"
+    assert scenario.perception.mode in ("image", "image_force", "oracle")
+    assert scenario.planner.n == 320 and scenario.planner.m == 32
+    assert scenario.planner.diameter == 0.008 and scenario.planner.v_z == -6.0e-6
+    assert scenario.planner.stop_fraction == 0.8 and scenario.planner.stop_level == 0.85
+    assert "plane_fit" in default_scenario_yaml()
+
+
+def test_file_then_overrides(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text("specimen: {kind: mouse, tilt_deg: 3}\nplanner: {plane_fit: false}\n")
+    scenario = load_scenario(path, ["planner.v_z=-4e-6", "specimen.thickness_mm=[0.2, 0.4]"])
+    assert scenario.specimen.kind == "mouse" and scenario.specimen.tilt_deg == 3.0
+    assert scenario.planner.plane_fit is False and scenario.planner.v_z == -4e-6
+    assert scenario.specimen.thickness_mm == [0.2, 0.4]
+    assert scenario.planner.n == 320  # untouched keys keep their defaults
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("planner:\n  nn: 3\n", "s.yaml: unknown key 'planner.nn' (did you mean 'n'?)"),
+        ("plannr: {}\n", "s.yaml: unknown key 'plannr' (did you mean 'planner'?)"),
+        ("planner: {n: abc}\n", "s.yaml: key 'planner.n' expects an integer, got 'abc'"),
+        ("planner: {n: 2.5}\n", "s.yaml: key 'planner.n' expects an integer, got 2.5"),
+        ("planner: {plane_fit: 3}\n", "s.yaml: key 'planner.plane_fit' expects true or false"),
+        ("specimen: {thickness_mm: [0.3, x]}\n", "key 'specimen.thickness_mm[1]' expects a number"),
+        ("specimen: {kind: cat}\n", "key 'specimen.kind' expects one of egg, mouse, got 'cat'"),
+        ("planner: 3\n", "key 'planner' expects a mapping, got 3"),
+        ("- 1\n", "the top level must be a mapping"),
+        ("a: [\n", "not valid YAML (line"),
+    ],
+)
+def test_file_errors_name_file_and_key(tmp_path, text, message):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as error:
+        load_scenario(path)
+    assert message in str(error.value)
+    assert str(path) in str(error.value) and "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("planner.nope=1", "--set planner.nope=1: unknown key 'planner.nope'"),
+        ("planner.n=abc", "key 'planner.n' expects an integer, got 'abc'"),
+        ("planner=3", "key 'planner' expects a mapping"),
+        ("planner.n.x=3", "key 'planner.n' is not a section"),
+        ("planner.n", "expected key.path=value"),
+    ],
+)
+def test_override_errors(override, message):
+    with pytest.raises(ScenarioError) as error:
+        load_scenario(overrides=[override])
+    assert message in str(error.value)
+
+
+def test_missing_file():
+    with pytest.raises(ScenarioError, match="nope.yaml: scenario file not found"):
+        load_scenario("nope.yaml")
+
+
+def test_cli_reports_scenario_errors_in_one_line_with_status_2(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("simulation: {max_time_s: soon}\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "craniodrill.diagrams.cli", "simulate", "--scenario", str(path)],
+        capture_output=True, text=True, check=False,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    expected = f"craniodrill: {path}: key 'simulation.max_time_s' expects a number, got 'soon'"
+    assert lines == [expected]
+    assert "Traceback" not in result.stderr
