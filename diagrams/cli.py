@@ -48,6 +48,25 @@ def _make_parser() -> argparse.ArgumentParser:
                          help="output file: .svg, .png or .dot")
     inspect.add_argument("--depth", type=int, default=2, help="subsystem depth to draw")
 
+    benchmark = commands.add_parser(
+        "benchmark", help="speed and accuracy figures as JSON (benchmark.json)"
+    )
+    _add_scenario_arguments(benchmark)
+    benchmark.add_argument("--out", metavar="DIR", default="runs/benchmark",
+                           help="output folder (default runs/benchmark)")
+    benchmark.add_argument("--only", choices=("trial", "ik"), help="run one group only")
+
+    sweep = commands.add_parser(
+        "sweep", help="N seeded trials of one specimen kind (sweep.json, one folder a trial)"
+    )
+    sweep.add_argument("--kind", choices=("egg", "mouse"), default="egg")
+    sweep.add_argument("--trials", type=int, default=20)
+    sweep.add_argument("--first-seed", type=int, default=0)
+    sweep.add_argument("--workers", type=int, default=2, help="parallel trial processes")
+    sweep.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
+                       default=[], help="scenario override applied to every trial")
+    sweep.add_argument("--out", metavar="DIR", default="runs/sweep")
+
     scenario = commands.add_parser("scenario", help="print the embedded default scenario")
     scenario.add_argument("--check", metavar="FILE",
                           help="validate FILE instead and print the merged scenario")
@@ -95,6 +114,24 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _benchmark(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.benchmark import run_benchmark
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    print(json.dumps(run_benchmark(scenario, Path(args.out), args.only), indent=2))
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.sweep import run_sweep
+
+    load_scenario(overrides=args.overrides)  # one-line errors before any process starts
+    report = run_sweep(args.kind, args.trials, args.overrides, args.workers, Path(args.out),
+                       args.first_seed)
+    print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
 def _scenario(args: argparse.Namespace) -> int:
     if args.check is None:
         print(default_scenario_yaml(), end="")
@@ -105,7 +142,13 @@ def _scenario(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"simulate": _simulate, "inspect": _inspect, "scenario": _scenario}
+_COMMANDS = {
+    "simulate": _simulate,
+    "inspect": _inspect,
+    "benchmark": _benchmark,
+    "sweep": _sweep,
+    "scenario": _scenario,
+}
 
 if __name__ == "__main__":
     sys.exit(main())

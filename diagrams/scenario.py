@@ -23,6 +23,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from craniodrill.systems.force_sensor import ForceSensorConfig
 from craniodrill.systems.ik import IkConfig
+from craniodrill.systems.observer import ObserverConfig
 from craniodrill.systems.specimen import SpecimenConfig
 from craniodrill.systems.supervisor import SupervisorConfig
 
@@ -31,6 +32,10 @@ from craniodrill.systems.supervisor import SupervisorConfig
 class PerceptionConfig:
     # image | image_force | oracle (ground truth sampled like the camera, for tests).
     mode: str = "oracle"
+    camera_rate_hz: float = 10.0  # camera frame rate in simulation, Hz
+    # Points of the circle closer than this (xy) to the drill tip are hidden under the
+    # drill in the camera's view, m.
+    occlusion_radius: float = 0.002
 
 
 @dc.dataclass
@@ -86,6 +91,7 @@ class Scenario:
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
     station: StationConfig = dc.field(default_factory=StationConfig)
     force: ForceSensorConfig = dc.field(default_factory=ForceSensorConfig)
+    observer: ObserverConfig = dc.field(default_factory=ObserverConfig)
     ik: IkConfig = dc.field(default_factory=IkConfig)
     supervisor: SupervisorConfig = dc.field(default_factory=SupervisorConfig)
     lcm: LcmConfig = dc.field(default_factory=LcmConfig)
@@ -95,6 +101,14 @@ class Scenario:
 CHOICES: dict[str, tuple[str, ...]] = {
     "specimen.kind": ("egg", "mouse"),
     "perception.mode": ("image", "image_force", "oracle"),
+}
+
+
+# Specimen defaults that depend on the kind (DESIGN.md ranges): applied to every key a
+# scenario does not set itself, so `--set specimen.kind=mouse` gives a plausible skull.
+KIND_DEFAULTS: dict[str, dict[str, Any]] = {
+    "egg": {},
+    "mouse": {"thickness_mm": [0.15, 0.45], "curvature_radius_mm": 9.0, "tilt_deg": 3.0},
 }
 
 
@@ -135,6 +149,11 @@ def load_scenario(
         _check(Scenario, data, "", source)
     for override in overrides:
         _apply_override(data, override)
+    specimen = data.get("specimen", {})
+    for key, value in KIND_DEFAULTS[specimen.get("kind", SpecimenConfig.kind)].items():
+        specimen.setdefault(key, value)
+    if specimen:
+        data["specimen"] = specimen
     try:
         return yaml_load_typed(schema=Scenario, data=yaml.safe_dump(data), defaults=Scenario())
     except (RuntimeError, ValueError) as error:  # pragma: no cover - _check catches these

@@ -2,85 +2,223 @@
 
     load_scenario -> make_station -> add_world -> add_controller -> run_trial
 
-(The world and the controller arrive with the closed-loop issue; until then a trial holds
-the arm at home for ``simulation.max_time_s``.)
+``build_trial`` assembles the diagram (``craniodrill inspect`` draws it); ``run_trial``
+simulates it until the supervisor has finished (stop criterion or protective stop, then
+the retract) or ``simulation.max_time_s`` passes, and writes ``summary.json`` plus an LCM
+log of the run's signals (``signals.lcm``, flushed as it goes).
 """
 
 from __future__ import annotations
 
 import dataclasses as dc
 import json
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort, System
 from pydrake.systems.primitives import ConstantVectorSource
 from tqdm import tqdm
 
+from craniodrill.diagrams.controller import Controller, TrialStart, add_controller
 from craniodrill.diagrams.scenario import Scenario
 from craniodrill.diagrams.station import home_posture, make_station
+from craniodrill.diagrams.workcell import make_arm_plant, solve_tool_posture
+from craniodrill.diagrams.world import World, add_world, make_specimen_model
+from craniodrill.hardware.lcm_log import LcmLogWriter
+from craniodrill.systems.signal_logger import PoseToVector, SignalLogger
+from craniodrill.systems.specimen import SpecimenModel, initial_gap, start_height
+from craniodrill.systems.supervisor import DONE, REASONS
+
+SIGNAL_LOG = "signals.lcm"
+FAST_LOG_HZ = 50.0  # joint, tip, force and status signals (every IK step at 50 Hz)
+SLOW_LOG_HZ = 2.0  # the 320-point profiles
 
 
 @dc.dataclass
 class TrialDiagram:
     diagram: Diagram
     station: Diagram
+    controller: Controller | None
+    world: World | None
+    start: TrialStart
+    log: LcmLogWriter | None = None
+
+
+def trial_start(scenario: Scenario, model: SpecimenModel) -> TrialStart:
+    """As the operator sets it (DESIGN.md): the tip ``initial_gap`` (seeded, 0.1-0.5 mm)
+    above the highest surface point of the circle, tool axis vertical, on the circle at
+    the first trajectory point; every trajectory point starts at that height."""
+    planner = scenario.planner
+    z_start = start_height(model) + initial_gap(scenario.specimen)
+    phi_start = -np.pi
+    radius = 0.5 * planner.diameter
+    tip = np.array([
+        planner.center[0] + radius * np.cos(phi_start),
+        planner.center[1] + radius * np.sin(phi_start),
+        z_start,
+    ])
+    kinematics = make_arm_plant()
+    q = solve_tool_posture(kinematics, tip, joint_margin=0.10,
+                           q_seed=home_posture(scenario, kinematics))
+    return TrialStart(q=q, z_start=float(z_start), phi_start=phi_start)
 
 
 def build_trial(
-    scenario: Scenario, hardware: bool = False, meshcat: Meshcat | None = None
+    scenario: Scenario,
+    hardware: bool = False,
+    meshcat: Meshcat | None = None,
+    replace: dict[str, System] | None = None,
+    log_path: Path | None = None,
+    tap: Callable[[DiagramBuilder, dict[str, OutputPort]], dict[str, OutputPort]] | None = None,
 ) -> TrialDiagram:
+    """The full diagram of one trial. ``replace`` swaps controller blocks by name;
+    ``tap(builder, sources)`` may insert systems between the world/station signals and
+    the controller (fault injection, filters) and returns the sources to use."""
     builder = DiagramBuilder()
-    station = builder.AddSystem(make_station(scenario, hardware=hardware, meshcat=meshcat))
-    command = builder.AddNamedSystem("home_command", ConstantVectorSource(home_posture(scenario)))
-    builder.Connect(command.get_output_port(), station.GetInputPort("arm.position_commanded"))
+    if hardware:
+        # The hardware controller (start from the jogged pose, image perception) arrives
+        # with the hardware issue; until then the hardware diagram holds home.
+        station = builder.AddSystem(make_station(scenario, hardware=True))
+        q_home = home_posture(scenario)
+        command = builder.AddNamedSystem("home_command", ConstantVectorSource(q_home))
+        builder.Connect(command.get_output_port(), station.GetInputPort("arm.position_commanded"))
+        diagram = builder.Build()
+        diagram.set_name("craniodrill")
+        return TrialDiagram(diagram, station, None, None, TrialStart(q_home, np.nan))
+
+    model = make_specimen_model(scenario)
+    start = trial_start(scenario, model)
+    station = builder.AddSystem(make_station(scenario, meshcat=meshcat, q_initial=start.q))
+    world = add_world(builder, scenario, station, model)
+    sources = {
+        "arm.position_measured": station.GetOutputPort("arm.position_measured"),
+        "arm.tool_pose": station.GetOutputPort("arm.tool_pose"),
+        **world.sources(),
+    }
+    if tap is not None:
+        sources = tap(builder, sources)
+    controller = add_controller(builder, scenario, sources, start, replace)
+    builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
+    log = _add_signal_logs(builder, scenario, station, world, controller, log_path)
     diagram = builder.Build()
     diagram.set_name("craniodrill")
-    return TrialDiagram(diagram=diagram, station=station)
+    return TrialDiagram(diagram, station, controller, world, start, log)
+
+
+def _add_signal_logs(builder, scenario, station, world, controller, log_path):
+    if log_path is None or not scenario.simulation.log_lcm:
+        return None
+    writer = LcmLogWriter(log_path)
+    tip = builder.AddNamedSystem("tip_vector", PoseToVector())
+    builder.Connect(station.GetOutputPort("arm.tool_pose"), tip.get_input_port())
+    fast = {
+        "q": station.GetOutputPort("arm.position_measured"),
+        "q_cmd": controller.q_cmd,
+        "tip": tip.get_output_port(),
+        "tip_target": controller["spline"].GetOutputPort("tip_target"),
+        "force": world.force_sensor.GetOutputPort("force"),
+        "status": controller["supervisor"].GetOutputPort("status"),
+        "ik_status": controller["ik"].GetOutputPort("ik_status"),
+        "membrane_depth": world.specimen.GetOutputPort("membrane_depth"),
+    }
+    slow = {
+        "c": controller["fusion"].GetOutputPort("c"),
+        "z_points": controller["z_planner"].GetOutputPort("z_points"),
+        "c_true": world.specimen.GetOutputPort("completion_true"),
+    }
+    for name, signals, rate in (("signal_logger", fast, FAST_LOG_HZ),
+                                ("profile_logger", slow, SLOW_LOG_HZ)):
+        logger = builder.AddNamedSystem(
+            name, SignalLogger(writer, {k: p.size() for k, p in signals.items()}, rate)
+        )
+        for key, port in signals.items():
+            builder.Connect(port, logger.GetInputPort(key))
+    return writer
 
 
 def run_trial(
-    scenario: Scenario, out_dir: Path | None = None, meshcat: Meshcat | None = None
+    scenario: Scenario,
+    out_dir: Path | None = None,
+    meshcat: Meshcat | None = None,
+    replace: dict[str, System] | None = None,
+    tap: Callable[[DiagramBuilder, dict[str, OutputPort]], dict[str, OutputPort]] | None = None,
 ) -> dict:
-    """Simulates one trial and returns (and writes to ``out_dir/summary.json``) its summary."""
-    trial = build_trial(scenario, meshcat=meshcat)
-    simulator = Simulator(trial.diagram)
-    if meshcat is not None:
-        simulator.set_target_realtime_rate(1.0)
-    simulator.Initialize()
-    context = simulator.get_context()
-    end_time = scenario.simulation.max_time_s
-    chunk = 1.0
-    start = time.perf_counter()
-    with tqdm(
-        total=end_time, unit="sim s", disable=not scenario.simulation.progress,
-        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]",
-    ) as bar:
-        while context.get_time() < end_time - 1e-9:
-            target = min(end_time, context.get_time() + chunk)
-            simulator.AdvanceTo(target)
-            bar.update(target - bar.n)
-    wall = time.perf_counter() - start
-    q = trial.station.GetOutputPort("arm.position_measured").Eval(
-        trial.station.GetMyContextFromRoot(context)
-    )
-    summary = {
-        "outcome": "idle",
-        "success": False,
-        "drilling_time_s": 0.0,
-        "wall_time_s": wall,
-        "realtime_factor": context.get_time() / wall if wall > 0 else float("inf"),
-        "cut_through_fraction": 0.0,
-        "max_membrane_depth_um": 0.0,
-        "specimen": scenario.specimen.kind,
-        "perception_mode": scenario.perception.mode,
-        "simulated_time_s": context.get_time(),
-        "final_home_error_rad": float(np.max(np.abs(q - home_posture(scenario)))),
-    }
+    """Simulates one trial; returns (and writes to ``out_dir/summary.json``) its summary.
+    ``replace`` and ``tap`` as in ``build_trial``."""
+    log_path = out_dir / SIGNAL_LOG if out_dir is not None else None
+    trial = build_trial(scenario, meshcat=meshcat, replace=replace, log_path=log_path, tap=tap)
+    try:
+        summary = _simulate(trial, scenario, meshcat is not None)
+    finally:
+        if trial.log is not None:
+            trial.log.close()
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _simulate(trial: TrialDiagram, scenario: Scenario, realtime: bool) -> dict:
+    simulator = Simulator(trial.diagram)
+    if realtime:
+        simulator.set_target_realtime_rate(1.0)
+    root = simulator.get_context()
+    supervisor = trial.controller["supervisor"]
+    specimen = trial.world.specimen
+    supervisor_context = supervisor.GetMyContextFromRoot(root)
+    specimen_context = specimen.GetMyContextFromRoot(root)
+    status_port = supervisor.GetOutputPort("status")
+    end_time = scenario.simulation.max_time_s
+    chunk = 0.5
+    start = time.perf_counter()
+    simulator.Initialize()
+    with tqdm(
+        total=end_time, unit="s", disable=not scenario.simulation.progress, file=sys.stderr,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}{postfix}]",
+    ) as bar:
+        while root.get_time() < end_time - 1e-9:
+            simulator.AdvanceTo(min(end_time, root.get_time() + chunk))
+            status = status_port.Eval(supervisor_context)
+            numbers = specimen.summary(specimen_context)
+            bar.set_postfix_str(
+                f"c>=stop {status[2]:.0%}  cut {numbers['cut_through_fraction']:.0%}  "
+                f"membrane {numbers['max_membrane_depth'] * 1e6:.0f} um", refresh=False,
+            )
+            bar.update(root.get_time() - bar.n)
+            if int(status[0]) == DONE:
+                break
+    wall = time.perf_counter() - start
+    status = status_port.Eval(supervisor_context)
+    reason = REASONS[int(status[1])]
+    stopped_by = {"none": "timeout", "completed": "criterion", "e_stop": "observer"}.get(
+        reason, "supervisor"
+    )
+    outcome = specimen.judge_outcome(specimen_context, stopped_by)
+    truth = specimen.summary(specimen_context)
+    drilling_time = float(status[3]) if np.isfinite(status[3]) else float(root.get_time())
+    return {
+        "outcome": outcome,
+        "success": outcome == "success",
+        "drilling_time_s": drilling_time,
+        "wall_time_s": wall,
+        "realtime_factor": root.get_time() / wall if wall > 0 else float("inf"),
+        "cut_through_fraction": truth["cut_through_fraction"],
+        "max_membrane_depth_um": truth["max_membrane_depth"] * 1e6,
+        "specimen": scenario.specimen.kind,
+        "perception_mode": scenario.perception.mode,
+        "plane_fit": scenario.planner.plane_fit,
+        "seed": scenario.specimen.seed,
+        "tilt_deg": scenario.specimen.tilt_deg,
+        "stop_reason": reason,
+        "progress_at_stop": float(status[2]),
+        "simulated_time_s": float(root.get_time()),
+        "completion_mean": truth["completion_mean"],
+        "completion_min": truth["completion_min"],
+        "membrane_ruptured": bool(truth["membrane_ruptured"]),
+        "note": "simulated: measures the software against its own specimen model",
+    }

@@ -10,7 +10,7 @@ import dataclasses as dc
 import functools
 
 import numpy as np
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
@@ -123,3 +123,24 @@ def tip_pose(plant: MultibodyPlant, q: np.ndarray) -> RigidTransform:
     context = plant.CreateDefaultContext()
     plant.SetPositions(context, plant.GetModelInstanceByName(ARM_MODEL), q)
     return plant.GetFrameByName(TIP_FRAME).CalcPoseInWorld(context)
+
+
+def solve_retract_posture(plant: MultibodyPlant, q: np.ndarray, distance: float) -> np.ndarray:
+    """The posture that backs the drill tip ``distance`` (m) out along its tool axis from
+    posture ``q``, keeping the tool orientation, within the joint limits and as close to
+    ``q`` as possible. Falls back to ``q`` (hold) if no such posture exists."""
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, q)
+    tip = plant.GetFrameByName(TIP_FRAME)
+    X_R_tip = tip.CalcPoseInWorld(context)
+    target = X_R_tip.translation() - distance * X_R_tip.rotation().col(2)
+    ik = InverseKinematics(plant, plant.CreateDefaultContext())
+    ik.AddPositionConstraint(tip, np.zeros(3), plant.world_frame(), target, target)
+    ik.AddOrientationConstraint(
+        plant.world_frame(), X_R_tip.rotation(), tip, RotationMatrix(), 1e-4
+    )
+    program = ik.get_mutable_prog()
+    program.AddQuadraticErrorCost(np.eye(len(q)), q, ik.q())
+    program.SetInitialGuess(ik.q(), q)
+    result = Solve(program)
+    return result.GetSolution(ik.q()) if result.is_success() else np.array(q, dtype=float)

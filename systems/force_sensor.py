@@ -1,8 +1,195 @@
-"""The force sensor under the clamp (ThinNANO-like, 128 Hz), simulated."""
+"""The force sensor under the clamp (ThinNANO-like, 128 Hz), simulated.
+
+The lab reads a ThinNANO force sensor through an I2C analog input board on a Raspberry
+Pi at 128 samples per second (the paper). Each sample k at t_k = k / rate_hz is::
+
+    f_k = Q( G f_true(t_k) + b_k + sigma_w w_k + v_k )
+
+- ``G`` = I + calibration error: diagonal gain errors (std ``gain_error_std``) and
+  axis crosstalk (std ``crosstalk_std``), drawn once from the seed.
+- ``b_k``: bias, a per-axis Ornstein-Uhlenbeck drift (stationary std ``bias_drift_std``,
+  time constant ``bias_drift_time_constant``) starting from a tare residual (std
+  ``bias_initial_std``).
+- ``w_k``: white noise, std ``noise_std`` per axis.
+- ``v_k``: spindle vibration, sum over harmonics h of ``A_k * rel_h * sin(h theta_k +
+  phase_h,axis)`` per axis, with seeded phases and axis weights; the spindle angle
+  ``theta`` advances at ``spindle_rpm`` with a slowly wandering speed (relative OU
+  jitter ``spindle_speed_jitter``, 1 s time constant). Sampling a 333 Hz vibration at
+  128 Hz aliases it to a 51 Hz line (and its harmonics to their aliases), as on the
+  real bench. The amplitude ``A_k = vibration_amplitude + vibration_contact_gain *
+  |f_true|`` grows when the burr touches the specimen (the vibration reaches the clamp
+  through the contact).
+- ``Q``: the ADC, ``adc_bits`` bits over +-``full_scale`` N (step 2 full_scale /
+  2^adc_bits), clipped at full scale when ``clip`` is on.
+
+All random draws come from the seed: the calibration from one stream, and the per-sample
+normals from chunks of 1024 samples, each drawn from (seed, chunk index), so a sample is
+a pure function of the seed, its index and the state (contexts can be cloned and
+replayed).
+"""
 
 import dataclasses as dc
+import math
+
+import numpy as np
+from pydrake.systems.framework import Context, DiscreteValues, LeafSystem
 
 
 @dc.dataclass
 class ForceSensorConfig:
     rate_hz: float = 128.0  # sample rate, Hz
+    seed: int = 0  # seeds every random draw of the sensor
+    noise_std: float = 0.004  # white noise per axis and sample, N
+    bias_initial_std: float = 0.01  # tare residual at the start, per axis, N
+    bias_drift_std: float = 0.02  # stationary std of the bias drift (OU), per axis, N
+    bias_drift_time_constant: float = 120.0  # correlation time of the bias drift, s
+    gain_error_std: float = 0.02  # relative gain error per axis, 1
+    crosstalk_std: float = 0.01  # relative crosstalk between axes, 1
+    spindle_rpm: float = 20000.0  # drill spindle speed (MD1200 range; assumption), rev/min
+    spindle_speed_jitter: float = 0.002  # relative std of the spindle speed wander, 1
+    vibration_amplitude: float = 0.002  # spindle vibration at the clamp, burr in air, N
+    vibration_contact_gain: float = 0.1  # extra vibration per newton of contact force, 1
+    vibration_harmonics: list[float] = dc.field(
+        default_factory=lambda: [1.0, 0.5, 0.25]
+    )  # relative amplitude of spindle harmonics 1, 2, 3, ..., 1
+    adc_bits: int = 16  # ADC resolution, bits
+    full_scale: float = 10.0  # ADC range +-full_scale, N
+    clip: bool = True  # clip at full scale (else the quantiser extends without limit)
+
+
+# Discrete state layout.
+FORCE = slice(0, 3)  # last sample, N
+BIAS = slice(3, 6)  # bias drift, N
+SPINDLE_ANGLE = 6  # spindle angle, rad (mod 2 pi)
+SPEED_DEVIATION = 7  # relative spindle speed deviation, 1
+SAMPLE_INDEX = 8  # samples taken so far
+STATE_SIZE = 9
+
+_NORMALS_PER_SAMPLE = 7  # white 3, bias 3, spindle speed 1
+_CHUNK = 1024
+_SPEED_TIME_CONSTANT = 1.0  # s
+
+
+def quantize(value: np.ndarray, bits: int, full_scale: float, clip: bool = True) -> np.ndarray:
+    """The ADC: round to steps of 2 full_scale / 2^bits (N); clip to the signed range
+    [-full_scale, full_scale - step] when ``clip``."""
+    step = 2.0 * full_scale / 2**bits
+    codes = np.round(np.asarray(value, dtype=float) / step)
+    if clip:
+        codes = np.clip(codes, -(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
+    return codes * step
+
+
+class ForceSensorModel:
+    """The sensor's math: seeded calibration and the sample recursion (no Drake)."""
+
+    def __init__(self, config: ForceSensorConfig):
+        self.config = config
+        self.period = 1.0 / config.rate_hz
+        rng = np.random.default_rng(np.random.SeedSequence([int(config.seed), 7919, 0]))
+        gains = 1.0 + config.gain_error_std * rng.standard_normal(3)
+        crosstalk = config.crosstalk_std * rng.standard_normal((3, 3))
+        np.fill_diagonal(crosstalk, 0.0)
+        self.gain_matrix = np.diag(gains) + crosstalk
+        harmonics = len(config.vibration_harmonics)
+        self.vibration_phases = rng.uniform(-np.pi, np.pi, (harmonics, 3))
+        weights = np.abs(rng.normal(1.0, 0.3, 3))
+        self.vibration_axis_weights = weights / np.sqrt(np.mean(weights**2))
+        self.initial_bias = config.bias_initial_std * rng.standard_normal(3)
+        self.initial_angle = float(rng.uniform(0.0, 2.0 * np.pi))
+        self._orders = np.arange(1, harmonics + 1, dtype=float)[:, None]
+        self._relative = np.asarray(config.vibration_harmonics, dtype=float)[:, None]
+        self._bias_decay = math.exp(-self.period / config.bias_drift_time_constant)
+        self._speed_decay = math.exp(-self.period / _SPEED_TIME_CONSTANT)
+        self._chunk_index = -1
+        self._chunk = np.zeros((_CHUNK, _NORMALS_PER_SAMPLE))
+
+    def initial_state(self) -> np.ndarray:
+        state = np.zeros(STATE_SIZE)
+        state[BIAS] = self.initial_bias
+        state[SPINDLE_ANGLE] = self.initial_angle
+        return state
+
+    def normals(self, sample_index: int) -> np.ndarray:
+        """The (7,) standard normals of sample ``sample_index`` (pure in seed and index)."""
+        chunk, row = divmod(int(sample_index), _CHUNK)
+        if chunk != self._chunk_index:
+            seed = np.random.SeedSequence([int(self.config.seed), 7919, 1, chunk])
+            self._chunk = np.random.default_rng(seed).standard_normal((_CHUNK, 7))
+            self._chunk_index = chunk
+        return self._chunk[row]
+
+    def sample(self, force_true: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """One sample: the new state (its ``FORCE`` part is the measured force, N)."""
+        config = self.config
+        force_true = np.asarray(force_true, dtype=float)
+        index = int(round(state[SAMPLE_INDEX]))
+        normal = self.normals(index)
+        new_state = np.array(state, dtype=float)
+        new_state[BIAS] = (
+            self._bias_decay * state[BIAS]
+            + config.bias_drift_std * math.sqrt(1.0 - self._bias_decay**2) * normal[3:6]
+        )
+        deviation = self._speed_decay * state[SPEED_DEVIATION] + config.spindle_speed_jitter * (
+            math.sqrt(1.0 - self._speed_decay**2) * normal[6]
+        )
+        new_state[SPEED_DEVIATION] = deviation
+        spindle_hz = config.spindle_rpm / 60.0 * (1.0 + deviation)
+        angle = (state[SPINDLE_ANGLE] + 2.0 * np.pi * spindle_hz * self.period) % (2.0 * np.pi)
+        new_state[SPINDLE_ANGLE] = angle
+        amplitude = config.vibration_amplitude + config.vibration_contact_gain * float(
+            np.linalg.norm(force_true)
+        )
+        vibration = (
+            amplitude
+            * self.vibration_axis_weights
+            * np.sum(self._relative * np.sin(self._orders * angle + self.vibration_phases), 0)
+        )
+        measured = (
+            self.gain_matrix @ force_true
+            + new_state[BIAS]
+            + config.noise_std * normal[0:3]
+            + vibration
+        )
+        new_state[FORCE] = quantize(measured, config.adc_bits, config.full_scale, config.clip)
+        new_state[SAMPLE_INDEX] = index + 1
+        return new_state
+
+
+class ForceSensor(LeafSystem):
+    """The simulated force sensor under the clamp: true reaction force in, samples out.
+
+    .. pydrake_system::
+
+        name: force_sensor
+        input_ports:
+        - reaction_force
+        output_ports:
+        - force
+
+    - ``reaction_force`` (3, N): the true force on the specimen in F_R (``specimen``).
+    - ``force`` (3, N): the measured force on the specimen in F_R, the last sample held
+      between samples (zero-order hold; zero before the first sample at t = 0).
+
+    A periodic discrete update at ``rate_hz`` takes each sample (``ForceSensorModel``).
+    """
+
+    def __init__(self, config: ForceSensorConfig):
+        super().__init__()
+        self.model = ForceSensorModel(config)
+        self._reaction = self.DeclareVectorInputPort("reaction_force", 3)
+        self._state_index = self.DeclareDiscreteState(self.model.initial_state())
+        self.DeclarePeriodicDiscreteUpdateEvent(self.model.period, 0.0, self._update)
+        self.DeclareVectorOutputPort(
+            "force",
+            3,
+            lambda context, output: output.SetFromVector(
+                context.get_discrete_state(self._state_index).value()[FORCE]
+            ),
+            {self.xd_ticket()},
+        )
+
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+        state = context.get_discrete_state(self._state_index).value()
+        new_state = self.model.sample(self._reaction.Eval(context), state)
+        discrete_state.set_value(self._state_index, new_state)

@@ -91,3 +91,12 @@ def test_cli_reports_scenario_errors_in_one_line_with_status_2(tmp_path):
     expected = f"craniodrill: {path}: key 'simulation.max_time_s' expects a number, got 'soon'"
     assert lines == [expected]
     assert "Traceback" not in result.stderr
+
+
+def test_mouse_gets_mouse_defaults_unless_set():
+    mouse = load_scenario(overrides=["specimen.kind=mouse"])
+    assert mouse.specimen.thickness_mm == [0.15, 0.45]
+    assert 6.0 <= mouse.specimen.curvature_radius_mm <= 12.0
+    own = load_scenario(overrides=["specimen.kind=mouse", "specimen.curvature_radius_mm=7"])
+    assert own.specimen.curvature_radius_mm == 7.0
+    assert load_scenario().specimen.thickness_mm == [0.30, 0.38]  # eggs keep theirs

@@ -1,0 +1,170 @@
+"""The controller: completion estimation -> planner -> spline -> IK -> supervisor.
+
+``add_controller(builder, scenario, sources, start)`` adds every block to any
+DiagramBuilder, each under its DESIGN.md name (``image_completion``, ``fusion``,
+``plane_fit``, ``z_planner``, ``spline``, ``ik``, ``supervisor``), and connects them by
+port name. ``sources`` maps the signals the controller reads to output ports of whatever
+is outside it — the simulated or the hardware station and, in simulation, the world:
+
+    arm.position_measured, arm.tool_pose, force_sensor.force      (always)
+    specimen.completion_true                                     (perception.mode oracle)
+    camera.rgb_image                                             (image modes)
+    e_stop                                                       (optional; default 0)
+
+Any block can be replaced without editing this builder: ``replace={"image_completion":
+MyEstimator(...)}`` uses your system instead, as long as it has the same port names.
+The controller's command is ``Controller.q_cmd`` (the supervisor's gated ``q_cmd``);
+connect it to the station's ``arm.position_commanded``.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+from collections.abc import Mapping
+
+import numpy as np
+from pydrake.systems.framework import DiagramBuilder, OutputPort, System
+from pydrake.systems.primitives import ConstantVectorSource
+
+from craniodrill.diagrams.scenario import Scenario, ScenarioError
+from craniodrill.diagrams.workcell import make_arm_plant, solve_retract_posture
+from craniodrill.systems.fusion import Fusion
+from craniodrill.systems.ik import Ik
+from craniodrill.systems.oracle_completion import OracleCompletion
+from craniodrill.systems.plane_fit import PlaneFit
+from craniodrill.systems.spline import Spline, circle_points_xy
+from craniodrill.systems.supervisor import Supervisor
+from craniodrill.systems.z_planner import ZPlanner
+
+BLOCKS = ("image_completion", "fusion", "plane_fit", "z_planner", "spline", "ik", "supervisor")
+
+
+@dc.dataclass(frozen=True)
+class TrialStart:
+    """Where the trial starts, as the operator set it: the arm posture (8), the tip height
+    every trajectory point starts at (m, F_R) and the tip's angle on the circle (rad)."""
+
+    q: np.ndarray
+    z_start: float
+    phi_start: float = -np.pi
+
+
+@dc.dataclass
+class Controller:
+    systems: dict[str, System]
+    q_cmd: OutputPort
+
+    def __getitem__(self, name: str) -> System:
+        return self.systems[name]
+
+
+def _default_image_completion(scenario: Scenario, points_xy: np.ndarray) -> System:
+    mode = scenario.perception.mode
+    if mode == "oracle":
+        return OracleCompletion(
+            points_xy,
+            scenario.planner.m,
+            rate_hz=scenario.perception.camera_rate_hz,
+            occlusion_radius=scenario.perception.occlusion_radius,
+        )
+    raise ScenarioError(
+        f"perception.mode: '{mode}' needs the trained image network, which this build "
+        "does not have yet; use perception.mode=oracle"
+    )
+
+
+def add_controller(
+    builder: DiagramBuilder,
+    scenario: Scenario,
+    sources: Mapping[str, OutputPort],
+    start: TrialStart,
+    replace: Mapping[str, System] | None = None,
+) -> Controller:
+    """Adds the controller (see the module docstring) and returns its blocks by name."""
+    replace = dict(replace or {})
+    unknown = set(replace) - set(BLOCKS)
+    if unknown:
+        raise ValueError(f"replace: no controller block named {sorted(unknown)}; have {BLOCKS}")
+    planner = scenario.planner
+    center = np.asarray(planner.center, dtype=float)
+    points_xy = circle_points_xy(center, planner.diameter, planner.n)
+    kinematics = make_arm_plant()
+
+    def block(name: str, make) -> System:
+        system = replace[name] if name in replace else make()
+        return builder.AddNamedSystem(name, system)
+
+    image_completion = block(
+        "image_completion", lambda: _default_image_completion(scenario, points_xy)
+    )
+    fusion = block("fusion", lambda: Fusion(planner.n, planner.m, planner.rate_hz))
+    plane_fit = block(
+        "plane_fit",
+        lambda: PlaneFit(
+            center, planner.diameter, planner.n, planner.plane_fit_min_points,
+            planner.plane_fit_min_arc, enabled=planner.plane_fit,
+        ),
+    )
+    z_planner = block(
+        "z_planner", lambda: ZPlanner(planner.n, planner.v_z, planner.rate_hz, start.z_start)
+    )
+    spline = block(
+        "spline",
+        lambda: Spline(
+            center, planner.diameter, planner.n, planner.period_s, planner.rate_hz,
+            phi_start=start.phi_start, t_start=0.0,
+        ),
+    )
+    ik = block("ik", lambda: Ik(kinematics, scenario.ik, start.q))
+    supervisor = block(
+        "supervisor",
+        lambda: Supervisor(
+            scenario.supervisor, planner.n, planner.stop_fraction, planner.stop_level,
+            start_height=start.z_start, q_initial=start.q,
+            retract_posture=lambda q, distance: solve_retract_posture(kinematics, q, distance),
+            ik_status_size=ik.GetOutputPort("ik_status").size(),
+        ),
+    )
+
+    def connect(source: OutputPort, system: System, port: str) -> None:
+        builder.Connect(source, system.GetInputPort(port))
+
+    def external(name: str) -> OutputPort:
+        if name not in sources:
+            raise ValueError(f"add_controller: sources has no '{name}' (have {sorted(sources)})")
+        return sources[name]
+
+    for port_index in range(image_completion.num_input_ports()):
+        name = image_completion.get_input_port(port_index).get_name()
+        source = {
+            "completion_true": "specimen.completion_true",
+            "tip_pose": "arm.tool_pose",
+            "rgb_image": "camera.rgb_image",
+        }.get(name, name)
+        connect(external(source), image_completion, name)
+    connect(image_completion.GetOutputPort("c_image"), fusion, "c_image")
+    connect(fusion.GetOutputPort("c"), plane_fit, "c")
+    connect(z_planner.GetOutputPort("z_points"), plane_fit, "z_points")
+    connect(fusion.GetOutputPort("c"), z_planner, "c")
+    connect(plane_fit.GetOutputPort("o_z"), z_planner, "o_z")
+    connect(z_planner.GetOutputPort("z_points"), spline, "z_points")
+    connect(external("arm.position_measured"), ik, "q")
+    connect(spline.GetOutputPort("tip_trajectory"), ik, "tip_trajectory")
+    connect(supervisor.GetOutputPort("ik_enable"), ik, "enable")
+    connect(fusion.GetOutputPort("c"), supervisor, "c")
+    connect(ik.GetOutputPort("q_cmd"), supervisor, "q_cmd_ik")
+    connect(external("arm.position_measured"), supervisor, "q")
+    connect(external("arm.tool_pose"), supervisor, "tip_pose")
+    connect(external("force_sensor.force"), supervisor, "force")
+    connect(ik.GetOutputPort("ik_status"), supervisor, "ik_status")
+    if "e_stop" in sources:
+        connect(sources["e_stop"], supervisor, "e_stop")
+    else:
+        no_stop = builder.AddNamedSystem("e_stop", ConstantVectorSource([0.0]))
+        connect(no_stop.get_output_port(), supervisor, "e_stop")
+
+    systems = {
+        "image_completion": image_completion, "fusion": fusion, "plane_fit": plane_fit,
+        "z_planner": z_planner, "spline": spline, "ik": ik, "supervisor": supervisor,
+    }
+    return Controller(systems=systems, q_cmd=supervisor.GetOutputPort("q_cmd"))

@@ -1,0 +1,104 @@
+"""Fusion of image and force completion (paper Sec. III-C, eq. c = w1⊙c_image + w2⊙c_force).
+
+``c_image`` (m points) is up-sampled to the n trajectory points by periodic linear
+interpolation along the circle. ``c_force`` (K future values, one per trajectory point
+ahead of the drill: 320 points per 16 s turn at 20 Hz is one sample per point) is placed
+at the K indices ahead of the drill's current index, with weights
+``w2 = acc(k / f) / 100`` there (acc from the force network's own evaluation, read from
+its weights' metadata) and 0 elsewhere; ``w1 = 1 - w2``. The result is clipped to
+[0, 1] and never decreases over time.
+"""
+
+import numpy as np
+from pydrake.systems.framework import LeafSystem
+
+
+def upsample_periodic(values: np.ndarray, n: int) -> np.ndarray:
+    """Periodic linear interpolation of m evenly spaced values (the first at index 0) to
+    n evenly spaced points."""
+    values = np.asarray(values, dtype=float)
+    m = len(values)
+    position = np.arange(n) * m / n
+    left = np.floor(position).astype(int) % m
+    right = (left + 1) % m
+    fraction = position - np.floor(position)
+    return (1.0 - fraction) * values[left] + fraction * values[right]
+
+
+def force_weights(k: int, f: float, a: float, b: float) -> np.ndarray:
+    """w2 for the K force predictions: acc(Δt) = a Δt + b (%), Δt = i / f, i = 1..K,
+    clipped to [0, 1]."""
+    dt = np.arange(1, k + 1) / f
+    return np.clip((a * dt + b) / 100.0, 0.0, 1.0)
+
+
+def fuse(
+    c_image_n: np.ndarray,
+    c_force: np.ndarray | None,
+    drill_index: int,
+    w2_force: np.ndarray | None,
+) -> np.ndarray:
+    """c = w1⊙c_image + w2⊙c_force over the n points; c_force applies at the K indices
+    following ``drill_index`` (cyclically), w1 = 1 - w2. Clipped to [0, 1]."""
+    c = np.array(c_image_n, dtype=float)
+    if c_force is not None and len(c_force):
+        n = len(c)
+        indices = (drill_index + 1 + np.arange(len(c_force))) % n
+        w2 = np.asarray(w2_force)
+        c[indices] = (1.0 - w2) * c[indices] + w2 * np.asarray(c_force)
+    return np.clip(c, 0.0, 1.0)
+
+
+def drill_index_of(tip_xy: np.ndarray, center: np.ndarray, n: int) -> int:
+    """The trajectory point nearest to the drill (by angle about the circle centre)."""
+    phi = np.arctan2(tip_xy[1] - center[1], tip_xy[0] - center[0])
+    return int(np.round((phi + np.pi) * n / (2.0 * np.pi))) % n
+
+
+class Fusion(LeafSystem):
+    """Fuses image (and optionally force) completion into c for the n trajectory points.
+
+    .. pydrake_system::
+
+        name: fusion
+        input_ports:
+        - c_image
+        - c_force (only with force)
+        - drill_index (only with force)
+        output_ports:
+        - c
+
+    ``c_image``: m, in [0, 1]. ``c_force``: K, in [0, 1]. ``drill_index``: 1, the
+    trajectory index under the drill. ``c``: n, in [0, 1], never decreasing; updated
+    periodically at ``rate_hz``.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        rate_hz: float,
+        force_window: int = 0,
+        force_weights_k: np.ndarray | None = None,
+    ):
+        super().__init__()
+        self._n = n
+        self._c_image = self.DeclareVectorInputPort("c_image", m)
+        self._use_force = force_window > 0
+        if self._use_force:
+            self._c_force = self.DeclareVectorInputPort("c_force", force_window)
+            self._drill_index = self.DeclareVectorInputPort("drill_index", 1)
+            self._w2 = np.asarray(force_weights_k, dtype=float)
+        self._state = self.DeclareDiscreteState(n)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self.DeclareStateOutputPort("c", self._state)
+
+    def _update(self, context, discrete_state) -> None:
+        c_image_n = upsample_periodic(self._c_image.Eval(context), self._n)
+        c_force = drill_index = None
+        if self._use_force:
+            c_force = self._c_force.Eval(context)
+            drill_index = int(self._drill_index.Eval(context)[0])
+        fused = fuse(c_image_n, c_force, drill_index or 0, self._w2 if self._use_force else None)
+        previous = context.get_discrete_state_vector().value()
+        discrete_state.get_mutable_vector().SetFromVector(np.maximum(previous, fused))

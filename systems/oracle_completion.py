@@ -1,0 +1,82 @@
+"""Oracle completion: ground truth sampled the way the camera would see it.
+
+Stands in the diagram as ``image_completion`` when ``perception.mode: oracle`` (planner
+and IK tests, and the closed loop before any network), with the same output port. It
+reads the specimen's ground truth, which no other controller block may.
+
+What the camera would see: the m points of the progress bar (every n/m-th trajectory
+point), refreshed at the camera rate; points whose xy distance to the drill tip is below
+``occlusion_radius`` are hidden under the drill and keep their last seen value; the
+progress bar never decreases (paper Sec. III-A).
+"""
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+
+def progress_bar_indices(n: int, m: int) -> np.ndarray:
+    """Indices of the m progress-bar points among the n trajectory points."""
+    if n % m:
+        raise ValueError(f"n = {n} must be a multiple of m = {m}")
+    return np.arange(m) * (n // m)
+
+
+def occluded(points_xy: np.ndarray, tip_xy: np.ndarray, radius: float) -> np.ndarray:
+    """Which points lie under the drill (xy distance to the tip below ``radius``)."""
+    return np.hypot(*(np.asarray(points_xy) - np.asarray(tip_xy)).T) < radius
+
+
+def observe_progress(
+    previous: np.ndarray, seen: np.ndarray, hidden: np.ndarray
+) -> np.ndarray:
+    """The progress bar after one frame: hidden points hold, the rest never decrease."""
+    return np.where(hidden, previous, np.maximum(previous, np.clip(seen, 0.0, 1.0)))
+
+
+class OracleCompletion(LeafSystem):
+    """Ground-truth completion at the m progress-bar points, occluded like the camera.
+
+    .. pydrake_system::
+
+        name: image_completion
+        input_ports:
+        - completion_true
+        - tip_pose
+        output_ports:
+        - c_image
+
+    ``completion_true``: n, ground-truth c_i from the specimen. ``tip_pose``: abstract
+    RigidTransform X_R_tip. ``c_image``: m, completion in [0, 1] at the progress-bar
+    points, updated at ``rate_hz``.
+    """
+
+    def __init__(
+        self,
+        points_xy: np.ndarray,
+        m: int,
+        rate_hz: float,
+        occlusion_radius: float,
+    ):
+        super().__init__()
+        n = len(points_xy)
+        self._indices = progress_bar_indices(n, m)
+        self._points_xy = np.asarray(points_xy)[self._indices]
+        self._occlusion_radius = occlusion_radius
+        self._truth = self.DeclareVectorInputPort("completion_true", n)
+        self._tip_pose = self.DeclareAbstractInputPort(
+            "tip_pose", AbstractValue.Make(RigidTransform())
+        )
+        self._state = self.DeclareDiscreteState(m)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self.DeclareStateOutputPort("c_image", self._state)
+
+    def _update(self, context, discrete_state) -> None:
+        seen = self._truth.Eval(context)[self._indices]
+        tip_xy = self._tip_pose.Eval(context).translation()[:2]
+        hidden = occluded(self._points_xy, tip_xy, self._occlusion_radius)
+        previous = context.get_discrete_state_vector().value()
+        discrete_state.get_mutable_vector().SetFromVector(
+            observe_progress(previous, seen, hidden)
+        )

@@ -1,0 +1,91 @@
+"""Records named vector signals of a run as ``lcmt_drake_signal`` messages in an LCM log.
+
+One channel per signal (``CRANIODRILL_<NAME>``), published periodically at ``rate_hz``
+in a periodic publish event (it never changes the state of the run); the log is flushed
+after every sample, so a crash keeps what happened.
+"""
+
+import numpy as np
+from drake import lcmt_drake_signal
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from craniodrill.hardware.lcm_log import LcmLogWriter
+
+CHANNEL_PREFIX = "CRANIODRILL_"
+
+
+def signal_channel(name: str) -> str:
+    return CHANNEL_PREFIX + name.upper()
+
+
+def encode_signal(values: np.ndarray, utime: int, coords: list[str]) -> bytes:
+    message = lcmt_drake_signal()
+    message.dim = len(values)
+    message.val = [float(v) for v in values]
+    message.coord = coords
+    message.timestamp = utime
+    return message.encode()
+
+
+class SignalLogger(LeafSystem):
+    """Logs each input port to an LCM log.
+
+    .. pydrake_system::
+
+        name: signal_logger
+        input_ports:
+        - <one vector port per named signal>
+
+    Each input's size is given at construction; units are those of the signal.
+    """
+
+    def __init__(self, writer: LcmLogWriter, signals: dict[str, int], rate_hz: float):
+        super().__init__()
+        self._writer = writer
+        self._ports = {}
+        self._coords = {}
+        for name, size in signals.items():
+            self._ports[name] = self.DeclareVectorInputPort(name, size)
+            self._coords[name] = [str(i) for i in range(size)]
+        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._publish)
+
+    def _publish(self, context) -> None:
+        if self._writer.closed:
+            return
+        utime = int(round(context.get_time() * 1e6))
+        for name, port in self._ports.items():
+            if port.HasValue(context):
+                data = encode_signal(port.Eval(context), utime, self._coords[name])
+                self._writer.write(utime, signal_channel(name), data)
+        self._writer.flush()
+
+
+class PoseToVector(LeafSystem):
+    """A tool pose as a loggable vector.
+
+    .. pydrake_system::
+
+        name: tip_vector
+        input_ports:
+        - tip_pose
+        output_ports:
+        - tip
+
+    ``tip_pose``: abstract RigidTransform X_R_tip. ``tip``: 4 = tip position in F_R (m)
+    and the angle between the tool axis and the drilling axis -z_R (rad).
+    """
+
+    def __init__(self):
+        super().__init__()
+        self._pose = self.DeclareAbstractInputPort(
+            "tip_pose", AbstractValue.Make(RigidTransform())
+        )
+        self.DeclareVectorOutputPort("tip", 4, self._calc)
+
+    def _calc(self, context, output) -> None:
+        pose = self._pose.Eval(context)
+        axis = pose.rotation().col(2)
+        angle = float(np.arccos(np.clip(-axis[2], -1.0, 1.0)))
+        output.SetFromVector(np.r_[pose.translation(), angle])

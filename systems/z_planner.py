@@ -1,0 +1,85 @@
+"""The z planner: the multimodal velocity damper (paper eqs. vp and zp).
+
+Each trajectory point i descends at a velocity damped by its completion level c_i::
+
+    v_z,i = (1 - c_i) v_z                               (eq. vp)
+    z_i(t + T) = z_i(t) + v_z,i T + o_z,i(t)            (eq. zp)
+
+with v_z < 0 the nominal descent velocity (m/s, F_R z up), T = 1/rate_hz the sampling
+time (s) and o_z,i the plane-fitting offset (m, from ``plane_fit``). The paper's symbols
+(c_i, v_z, o_z) are kept.
+
+Robustness beyond the paper: c is clipped to [0, 1]; a non-finite c_i counts as 1 (the
+point holds still: not knowing is no reason to descend) and a non-finite o_z,i as 0, so a
+NaN from upstream can never reach the arm command.
+"""
+
+from collections.abc import Sequence
+
+import numpy as np
+from pydrake.systems.framework import Context, DiscreteValues, LeafSystem
+
+
+def damper_step(z: np.ndarray, c: np.ndarray, o_z: np.ndarray, v_z: float, T: float) -> np.ndarray:
+    """One step of eq. zp: z + (1 - clip(c, 0, 1)) v_z T + o_z, m.
+
+    ``z`` (n, m), ``c`` (n, completion in [0, 1]), ``o_z`` (n, m), ``v_z`` m/s, ``T`` s.
+    """
+    completion = np.clip(np.nan_to_num(np.asarray(c, dtype=float), nan=1.0), 0.0, 1.0)
+    offsets = np.nan_to_num(np.asarray(o_z, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.asarray(z, dtype=float) + (1.0 - completion) * v_z * T + offsets
+
+
+class ZPlanner(LeafSystem):
+    """The multimodal velocity damper: completion and offsets -> trajectory-point heights.
+
+    .. pydrake_system::
+
+        name: z_planner
+        input_ports:
+        - c
+        - o_z
+        output_ports:
+        - z_points
+
+    - ``c`` (n, dimensionless in [0, 1]): drilling completion level per point.
+    - ``o_z`` (n, m): plane-fitting offsets (zeros when plane fitting is off).
+    - ``z_points`` (n, m): heights of the trajectory points in F_R (the discrete state).
+
+    Every 1/rate_hz s a periodic discrete update applies ``damper_step``. The output only
+    depends on the state, so ``plane_fit`` may compute ``o_z`` from ``z_points`` without
+    an algebraic loop.
+    """
+
+    def __init__(self, n: int, v_z: float, rate_hz: float, z_initial: float | Sequence[float]):
+        super().__init__()
+        self._n = int(n)
+        self._v_z = float(v_z)
+        self._period_s = 1.0 / float(rate_hz)
+        self._c = self.DeclareVectorInputPort("c", self._n)
+        self._o_z = self.DeclareVectorInputPort("o_z", self._n)
+        self._z_index = self.DeclareDiscreteState(self._heights(z_initial))
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period_s, 0.0, self._update)
+        self.DeclareStateOutputPort("z_points", self._z_index)
+
+    def _heights(self, z: float | Sequence[float]) -> np.ndarray:
+        heights = np.broadcast_to(np.asarray(z, dtype=float), (self._n,)).copy()
+        if not np.all(np.isfinite(heights)):
+            raise ValueError("ZPlanner: initial heights must be finite")
+        return heights
+
+    def set_initial_heights(self, context: Context, z: float | Sequence[float]) -> None:
+        """Sets the heights (m; scalar or (n,)) in this system's own context (from a
+        diagram's: ``GetMyMutableContextFromRoot``).
+
+        Call it before ``Simulator.Initialize`` so the spline's initial fit sees them.
+        """
+        self.ValidateContext(context)
+        context.SetDiscreteState(self._z_index, self._heights(z))
+
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+        z = context.get_discrete_state(self._z_index).value()
+        z_new = damper_step(
+            z, self._c.Eval(context), self._o_z.Eval(context), self._v_z, self._period_s
+        )
+        discrete_state.set_value(self._z_index, z_new)

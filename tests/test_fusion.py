@@ -1,0 +1,75 @@
+"""Fusion: up-sampling, force placement and weights, and the LeafSystem."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydrake.systems.analysis import Simulator
+
+from craniodrill.systems.fusion import (
+    Fusion,
+    drill_index_of,
+    force_weights,
+    fuse,
+    upsample_periodic,
+)
+
+
+def test_upsample_is_periodic_linear_interpolation():
+    c = upsample_periodic(np.array([0.0, 1.0, 0.5, 0.0]), 8)
+    np.testing.assert_allclose(c, [0.0, 0.5, 1.0, 0.75, 0.5, 0.25, 0.0, 0.0])
+    # The last points interpolate back towards the first (wrap-around).
+    np.testing.assert_allclose(upsample_periodic(np.array([1.0, 0.0]), 4), [1, 0.5, 0, 0.5])
+
+
+def test_force_weights_follow_the_accuracy_line():
+    w = force_weights(4, 20.0, a=-7.94, b=81.43)
+    np.testing.assert_allclose(w, (81.43 - 7.94 * np.arange(1, 5) / 20.0) / 100.0)
+    assert np.all(force_weights(80, 20.0, a=-50.0, b=60.0) >= 0.0)  # clipped at 0
+
+
+def test_fuse_places_force_ahead_of_the_drill_cyclically():
+    c_image = np.full(10, 0.2)
+    c = fuse(c_image, np.array([1.0, 1.0, 1.0]), drill_index=8, w2_force=np.array([0.5, 0.5, 0]))
+    expected = np.full(10, 0.2)
+    expected[9] = expected[0] = 0.6  # 0.5 * 0.2 + 0.5 * 1.0
+    np.testing.assert_allclose(c, expected)
+
+
+def test_drill_index_of_matches_the_circle_angles():
+    n = 320
+    for i in (0, 1, 159, 160, 319):
+        phi = -np.pi + 2 * np.pi * i / n
+        assert drill_index_of(np.array([np.cos(phi), np.sin(phi)]) * 0.004, np.zeros(2), n) == i
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    c_image=st.lists(st.floats(-0.5, 1.5), min_size=32, max_size=32),
+    c_force=st.lists(st.floats(-0.5, 1.5), min_size=80, max_size=80),
+    index=st.integers(0, 319),
+)
+def test_fused_completion_in_range_and_equal_to_image_away_from_force(c_image, c_force, index):
+    up = upsample_periodic(np.clip(c_image, 0, 1), 320)
+    w2 = force_weights(80, 20.0, -7.94, 81.43)
+    c = fuse(up, np.array(c_force), index, w2)
+    assert np.all((c >= 0) & (c <= 1))
+    untouched = np.ones(320, bool)
+    untouched[(index + 1 + np.arange(80)) % 320] = False
+    np.testing.assert_array_equal(c[untouched], up[untouched])
+
+
+@settings(max_examples=30, deadline=None)
+@given(frames=st.lists(st.lists(st.floats(0, 1), min_size=4, max_size=4), min_size=2,
+                       max_size=6))
+def test_fusion_system_output_never_decreases(frames):
+    fusion = Fusion(n=16, m=4, rate_hz=10.0)
+    context = fusion.CreateDefaultContext()
+    simulator = Simulator(fusion, context)
+    previous = np.zeros(16)
+    for k, frame in enumerate(frames):
+        fusion.get_input_port(0).FixValue(context, frame)
+        simulator.AdvanceTo(0.1 * k + 0.05)
+        c = fusion.get_output_port(0).Eval(context)
+        assert np.all(c >= previous - 1e-15) and np.all((c >= 0) & (c <= 1))
+        np.testing.assert_allclose(c, np.maximum(previous, upsample_periodic(frame, 16)))
+        previous = c.copy()
