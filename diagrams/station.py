@@ -73,9 +73,10 @@ class ToolPose(LeafSystem):
         self._plant = plant if plant is not None else make_arm_plant()
         self._plant_context = self._plant.CreateDefaultContext()
         self._tip = self._plant.GetFrameByName(TIP_FRAME)
-        self.DeclareVectorInputPort("q", NUM_ARM_JOINTS)
+        q = self.DeclareVectorInputPort("q", NUM_ARM_JOINTS)
         self.DeclareAbstractOutputPort(
-            "tool_pose", lambda: self._abstract_pose(), self._calc_tool_pose
+            "tool_pose", lambda: self._abstract_pose(), self._calc_tool_pose,
+            prerequisites_of_calc={self.input_port_ticket(q.get_index())},
         )
 
     @staticmethod

@@ -35,7 +35,7 @@ from craniodrill.systems.specimen import SpecimenModel, initial_gap, start_heigh
 from craniodrill.systems.supervisor import DONE, REASONS
 
 SIGNAL_LOG = "signals.lcm"
-FAST_LOG_HZ = 50.0  # joint, tip, force and status signals (every IK step at 50 Hz)
+FAST_LOG_HZ = 30.0  # joint, tip, force and status signals (every IK step)
 SLOW_LOG_HZ = 2.0  # the 320-point profiles
 
 

@@ -81,7 +81,7 @@ from craniodrill.diagrams.workcell import (
 
 @dc.dataclass
 class IkConfig:
-    rate_hz: float = 50.0  # solve rate, Hz
+    rate_hz: float = 30.0  # solve rate (the planner's), Hz
     horizon: int = 5  # prediction horizon N (joint increments)
     theta_max_deg: float = 1.0  # tool axis within this angle of the drilling axis, deg
     drilling_axis: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, -1.0])  # d, F_R

@@ -136,7 +136,15 @@ class Supervisor(LeafSystem):
         initial = np.concatenate([header, q0, q0, np.full(3, np.nan), q0])
         self._state = self.DeclareDiscreteState(initial)
         self.DeclarePeriodicDiscreteUpdateEvent(1.0 / config.rate_hz, 0.0, self._update)
-        self.DeclareVectorOutputPort("q_cmd", num_joints, self._calc_q_cmd)
+        # Evaluated at every plant step: depend only on what it reads, so unrelated state
+        # changes elsewhere in the diagram do not force a recomputation.
+        self.DeclareVectorOutputPort(
+            "q_cmd", num_joints, self._calc_q_cmd,
+            prerequisites_of_calc={
+                self.time_ticket(), self.xd_ticket(),
+                self.input_port_ticket(self._q_cmd_ik.get_index()),
+            },
+        )
         self.DeclareVectorOutputPort(
             "status", 4, self._calc_status, prerequisites_of_calc={self.xd_ticket()}
         )
