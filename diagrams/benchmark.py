@@ -3,7 +3,8 @@ the same run (Drake's own DoDifferentialInverseKinematics for the IK).
 
 Figures (keys of ``benchmark.json``):
 - ``realtime_factor_oracle_trial``: simulated / wall time of a full oracle-mode egg trial
-  on the default scenario (the whole diagram, logging included).
+  on the default scenario (the whole diagram, logging included); ``oracle_trial_*``: its
+  outcome, tip tracking of the servoed arm and largest tool-axis angle, from its log.
 - ``ik_*`` / ``drake_diffik_*``: see ``craniodrill.diagrams.ik_benchmark``.
 - ``machine``: what it ran on.
 """
@@ -29,13 +30,16 @@ def machine() -> dict:
 
 
 def benchmark_oracle_trial(scenario: Scenario) -> dict:
-    from craniodrill.diagrams.trial import run_trial
+    from craniodrill.diagrams.metrics import trial_log_metrics
+    from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
 
     scenario.simulation.progress = False
     with tempfile.TemporaryDirectory() as folder:
         summary = run_trial(scenario, out_dir=Path(folder))
+        metrics = trial_log_metrics(Path(folder) / SIGNAL_LOG)
     return {
         "realtime_factor_oracle_trial": summary["realtime_factor"],
+        **{f"oracle_trial_{key}": value for key, value in metrics.items()},
         "oracle_trial_outcome": summary["outcome"],
         "oracle_trial_simulated_s": summary["simulated_time_s"],
         "oracle_trial_wall_s": summary["wall_time_s"],

@@ -80,7 +80,9 @@ def run_sweep(
     if workers <= 1:
         results = [run_one(kind, seed, overrides, folder) for seed in seeds]
     else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+        # A fresh process a trial: nothing cached by one trial slows the next one down.
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers,
+                                                    max_tasks_per_child=1) as pool:
             futures = [pool.submit(run_one, kind, s, list(overrides), folder) for s in seeds]
             results = [future.result() for future in futures]
     report = {"kind": kind, "overrides": list(overrides), "summary": summarize(results),

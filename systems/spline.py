@@ -24,9 +24,9 @@ Fritsch-Carlson monotonicity condition and stays within the range of its two end
 
 Segments (eq. abcd). The paper solves a 4x4 system in global phi for each segment. Here
 each segment is the same cubic Hermite polynomial written in the local coordinate
-u = phi - phi_i (scipy's ``CubicHermiteSpline``): identical curve, but the global-phi
-Vandermonde matrix (entries up to pi^3, near-equal rows for short segments) is badly
-conditioned at n = 320 while the local form is not.
+u = phi - phi_i (``hermite_coefficients``, evaluated by scipy's ``PPoly``): identical
+curve, but the global-phi Vandermonde matrix (entries up to pi^3, near-equal rows for
+short segments) is badly conditioned at n = 320 while the local form is not.
 
 Units: phi in rad, z in m, dz/dphi in m/rad, time in s, positions in m, velocities in
 m/s, all in F_R.
@@ -38,7 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, Context, LeafSystem, State
-from scipy.interpolate import CubicHermiteSpline
+from scipy.interpolate import PPoly
 
 TWO_PI = 2.0 * math.pi
 
@@ -93,6 +93,21 @@ def _check_knots(phi: np.ndarray, z: np.ndarray) -> None:
         raise ValueError("spline knots: z must be finite")
 
 
+def hermite_coefficients(x: np.ndarray, y: np.ndarray, slopes: np.ndarray) -> np.ndarray:
+    """Eq. abcd per segment, in local coordinates u = phi - phi_i (same polynomial, better
+    conditioned than the paper's 4x4 inverse in global phi): (4, n-1) coefficients of
+    u^3, u^2, u, 1 of the cubic through (x_i, y_i), (x_i+1, y_i+1) with end slopes."""
+    h = np.diff(x)
+    secant = np.diff(y) / h
+    left, right = slopes[:-1], slopes[1:]
+    return np.vstack([
+        (left + right - 2.0 * secant) / h**2,
+        (3.0 * secant - 2.0 * left - right) / h,
+        left,
+        y[:-1],
+    ])
+
+
 class ConstrainedPeriodicSpline:
     """The periodic constrained cubic spline s(phi) through the knots (phi_i, z_i).
 
@@ -104,11 +119,10 @@ class ConstrainedPeriodicSpline:
         z = np.asarray(z, dtype=float)
         slopes = constrained_slopes(phi, z)
         # Close the curve: the segment from phi_{n-1} to phi_0 + 2*pi ends at knot 0.
-        self._curve = CubicHermiteSpline(
-            np.append(phi, phi[0] + TWO_PI),
-            np.append(z, z[0]),
-            np.append(slopes, slopes[0]),
-            extrapolate="periodic",
+        breaks = np.append(phi, phi[0] + TWO_PI)
+        self._curve = PPoly(
+            hermite_coefficients(breaks, np.append(z, z[0]), np.append(slopes, slopes[0])),
+            breaks, extrapolate="periodic",
         )
         self._slope_curve = self._curve.derivative()
         self.knots_phi = _read_only(phi)

@@ -29,6 +29,10 @@ def test_inspect_writes_an_svg_with_the_design_names(tmp_path, hardware):
         assert name in svg
     if hardware:
         assert "IiwaStatusReceiver" in svg and "force_sensor.force" in svg
+    else:  # the full closed loop, every block under its DESIGN.md name
+        for name in ("image_completion", "fusion", "plane_fit", "z_planner", "spline", "ik",
+                     "supervisor", "specimen", "force_sensor", "observer"):
+            assert f"name={name}<" in svg or f"name={name}" in svg, name
 
 
 def test_inspect_rejects_an_unknown_format(tmp_path):
@@ -36,9 +40,10 @@ def test_inspect_rejects_an_unknown_format(tmp_path):
     assert result.returncode == 2 and "must end in .svg, .png or .dot" in result.stderr
 
 
-def test_simulate_writes_summary_json(tmp_path):
+def test_simulate_writes_summary_json_and_log(tmp_path):
     result = _run("simulate", "--quiet", "--set", "simulation.max_time_s=0.5",
                   "--out", str(tmp_path))
+    assert (tmp_path / "signals.lcm").stat().st_size > 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary == json.loads(result.stdout)
     for key in ("outcome", "success", "drilling_time_s", "wall_time_s", "realtime_factor",
