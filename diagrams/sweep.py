@@ -28,8 +28,12 @@ def seeded_overrides(kind: str, seed: int) -> list[str]:
         low = rng.uniform(0.28, 0.33)
         high = min(0.40, low + rng.uniform(0.03, 0.07))
     elif kind == "mouse":
-        tilt = rng.uniform(0.0, 10.0)
+        # Mice are clamped nearly level in a head holder; on the tightest skulls (6 mm)
+        # a tilt would leave the 8 mm circle off the cap (slope over 60 deg), so the
+        # largest tilt shrinks there.
+        tilt_fraction = rng.uniform(0.0, 1.0)
         radius = rng.uniform(6.0, 12.0)
+        tilt = 6.0 * tilt_fraction * min(1.0, (radius - 6.0) / 1.5)
         low = rng.uniform(0.15, 0.25)
         high = rng.uniform(0.30, 0.45)
     else:
@@ -52,18 +56,24 @@ def run_one(kind: str, seed: int, overrides: Sequence[str], out_dir: str | None)
         overrides=[*seeded_overrides(kind, seed), *overrides, "simulation.progress=false"]
     )
     trial_dir = Path(out_dir) / f"{kind}_{seed:03d}" if out_dir is not None else None
-    return run_trial(scenario, out_dir=trial_dir)
+    try:
+        return run_trial(scenario, out_dir=trial_dir)
+    except ValueError as error:  # a specimen the model refuses: recorded, not fatal
+        return {"outcome": "error", "success": False, "seed": seed, "error": str(error),
+                "drilling_time_s": None, "realtime_factor": None}
 
 
 def summarize(results: Sequence[dict]) -> dict:
     n = len(results)
     rates = {f"{o}_rate": sum(r["outcome"] == o for r in results) / n for o in OUTCOMES}
     times = [r["drilling_time_s"] for r in results if r["success"]]
+    ran = [r["realtime_factor"] for r in results if r["outcome"] != "error"]
     return {
         "n": n,
         **rates,
+        "errors": sum(r["outcome"] == "error" for r in results),
         "mean_time_min": statistics.fmean(times) / 60.0 if times else None,
-        "mean_realtime_factor": statistics.fmean(r["realtime_factor"] for r in results),
+        "mean_realtime_factor": statistics.fmean(ran) if ran else None,
     }
 
 
