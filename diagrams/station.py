@@ -32,6 +32,7 @@ inertia included): ``kp = M_ii w^2``, ``kd = 2 zeta M_ii w``.
 from __future__ import annotations
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat, MeshcatVisualizer
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
@@ -75,15 +76,9 @@ class ToolPose(LeafSystem):
         self._tip = self._plant.GetFrameByName(TIP_FRAME)
         q = self.DeclareVectorInputPort("q", NUM_ARM_JOINTS)
         self.DeclareAbstractOutputPort(
-            "tool_pose", lambda: self._abstract_pose(), self._calc_tool_pose,
+            "tool_pose", lambda: AbstractValue.Make(RigidTransform()), self._calc_tool_pose,
             prerequisites_of_calc={self.input_port_ticket(q.get_index())},
         )
-
-    @staticmethod
-    def _abstract_pose():
-        from pydrake.common.value import AbstractValue
-
-        return AbstractValue.Make(RigidTransform())
 
     def _calc_tool_pose(self, context, output) -> None:
         self._plant.SetPositions(self._plant_context, self.get_input_port(0).Eval(context))

@@ -34,8 +34,14 @@ def add_workcell(plant: MultibodyPlant) -> None:
     parser.AddModels(url=WORKCELL_DIRECTIVES)
 
 
+@functools.lru_cache(maxsize=4)
 def make_arm_plant(time_step: float = 0.0) -> MultibodyPlant:
-    """A finalized plant of the work cell alone, for kinematics (IK, tool pose)."""
+    """A finalized plant of the work cell alone, for kinematics (IK, tool pose).
+
+    Shared and read-only: parsed once per process (a trial's builders all ask for it, and
+    ``solve_tool_posture``'s cache is keyed on the plant). Make your own Context from it;
+    never change the plant itself.
+    """
     plant = MultibodyPlant(time_step)
     add_workcell(plant)
     plant.Finalize()
