@@ -67,6 +67,49 @@ def _make_parser() -> argparse.ArgumentParser:
                        default=[], help="scenario override applied to every trial")
     sweep.add_argument("--out", metavar="DIR", default="runs/sweep")
 
+    dataset = commands.add_parser(
+        "dataset", help="record a training dataset from simulated trials"
+    )
+    dataset_kinds = dataset.add_subparsers(dest="dataset", metavar="WHAT", required=True)
+    image = dataset_kinds.add_parser(
+        "image", help="camera frames and 6-class masks (index.json, frames/, masks/)"
+    )
+    image.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    image.add_argument("--trials", type=int, required=True, help="seeded trials to record")
+    image.add_argument("--out", metavar="DIR", required=True)
+    image.add_argument("--first-seed", type=int, default=1000)
+    image.add_argument("--frame-period", type=float, default=4.0,
+                       help="simulated seconds between kept frames (default 4)")
+    image.add_argument("--max-time", type=float, default=400.0,
+                       help="longest trial, simulated seconds (default 400)")
+    image.add_argument("--workers", type=int, default=2, help="parallel trial processes")
+
+    train = commands.add_parser("train", help="train a perception network (CPU, seeded)")
+    train_kinds = train.add_subparsers(dest="network", metavar="WHAT", required=True)
+    train_image = train_kinds.add_parser("image", help="the image network (box + map)")
+    train_image.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    train_image.add_argument("--data", metavar="DIR", default=None,
+                             help="dataset folder (default runs/dataset_image_<kind>)")
+    train_image.add_argument("--out", metavar="FILE", default=None,
+                             help="checkpoint (default models/image_net_<kind>.pt)")
+    train_image.add_argument("--steps", type=int, default=3000)
+    train_image.add_argument("--seed", type=int, default=0)
+    train_image.add_argument("--time-limit", type=float, default=1680.0,
+                             help="stop training after this many seconds (default 28 min)")
+
+    evaluate = commands.add_parser("evaluate", help="evaluate a perception network")
+    evaluate_kinds = evaluate.add_subparsers(dest="network", metavar="WHAT", required=True)
+    evaluate_image = evaluate_kinds.add_parser(
+        "image", help="MAPE (blurred too), mAP and FPS on held-out frames (image_eval.json)"
+    )
+    evaluate_image.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    evaluate_image.add_argument("--data", metavar="DIR", default=None,
+                                help="dataset folder (default runs/dataset_image_<kind>)")
+    evaluate_image.add_argument("--weights", metavar="FILE", default=None,
+                                help="checkpoint (default models/image_net_<kind>.pt)")
+    evaluate_image.add_argument("--split", default="test", choices=("train", "val", "test"))
+    evaluate_image.add_argument("--out", metavar="DIR", required=True)
+
     scenario = commands.add_parser("scenario", help="print the embedded default scenario")
     scenario.add_argument("--check", metavar="FILE",
                           help="validate FILE instead and print the merged scenario")
@@ -132,6 +175,64 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.dataset import record_image_dataset
+
+    try:
+        index = record_image_dataset(
+            args.kind, args.trials, Path(args.out), first_seed=args.first_seed,
+            frame_period_s=args.frame_period, max_time_s=args.max_time, workers=args.workers,
+        )
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps({"out": str(args.out), "frames": len(index["frames"]),
+                      "counts": index["counts"]}, indent=2))
+    return 0
+
+
+def _default_paths(args: argparse.Namespace, weights: str | None) -> tuple[Path, Path]:
+    from craniodrill.models import MODELS_DIR
+
+    data = Path(args.data or f"runs/dataset_image_{args.kind}")
+    return data, Path(weights or MODELS_DIR / f"image_net_{args.kind}.pt")
+
+
+def _train(args: argparse.Namespace) -> int:
+    from craniodrill.perception.image_training import train_image_net
+
+    data, out = _default_paths(args, args.out)
+    if not (data / "index.json").is_file():
+        print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
+              f"`craniodrill dataset image --kind {args.kind} --out {data}`)", file=sys.stderr)
+        return EXIT_USAGE
+    metadata = train_image_net(data, out, steps=args.steps, seed=args.seed,
+                               time_limit_s=args.time_limit)
+    print(json.dumps({"out": str(out), "metrics": metadata.get("metrics"),
+                      "wall_time_s": metadata.get("wall_time_s")}, indent=2, default=str))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from craniodrill.perception.image_metrics import evaluate
+    from craniodrill.perception.image_training import load_image_net
+
+    data, weights = _default_paths(args, args.weights)
+    for path in (data / "index.json", weights):
+        if not path.is_file():
+            print(f"craniodrill: {path}: not found", file=sys.stderr)
+            return EXIT_USAGE
+    model = load_image_net(weights)
+    result = {"kind": args.kind, **evaluate(model, data, split=args.split, progress=True),
+              "weights": str(weights), "dataset": str(data), "split": args.split,
+              "note": "simulated: held-out frames of the project's specimen and camera models"}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "image_eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def _scenario(args: argparse.Namespace) -> int:
     if args.check is None:
         print(default_scenario_yaml(), end="")
@@ -147,6 +248,9 @@ _COMMANDS = {
     "inspect": _inspect,
     "benchmark": _benchmark,
     "sweep": _sweep,
+    "dataset": _dataset,
+    "train": _train,
+    "evaluate": _evaluate,
     "scenario": _scenario,
 }
 

@@ -21,13 +21,16 @@ from __future__ import annotations
 
 import dataclasses as dc
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder, OutputPort, System
 from pydrake.systems.primitives import ConstantVectorSource
 
 from craniodrill.diagrams.scenario import Scenario, ScenarioError
-from craniodrill.diagrams.workcell import make_arm_plant, solve_retract_posture
+from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex, solve_retract_posture
+from craniodrill.diagrams.world import camera_pose
+from craniodrill.models import MODELS_DIR
 from craniodrill.systems.fusion import Fusion
 from craniodrill.systems.ik import Ik
 from craniodrill.systems.oracle_completion import OracleCompletion
@@ -64,12 +67,49 @@ def _default_image_completion(scenario: Scenario, points_xy: np.ndarray) -> Syst
         return OracleCompletion(
             points_xy,
             scenario.planner.m,
-            rate_hz=scenario.perception.camera_rate_hz,
+            rate_hz=scenario.perception.camera.rate_hz,
             occlusion_radius=scenario.perception.occlusion_radius,
         )
-    raise ScenarioError(
-        f"perception.mode: '{mode}' needs the trained image network, which this build "
-        "does not have yet; use perception.mode=oracle"
+    return make_image_completion(scenario)
+
+
+def image_weights_path(scenario: Scenario) -> Path:
+    """The image network's checkpoint: ``perception.image_weights``, or the shipped
+    ``models/image_net_<kind>.pt`` for the specimen kind."""
+    configured = scenario.perception.image_weights
+    if configured:
+        return Path(configured)
+    return Path(MODELS_DIR) / f"image_net_{scenario.specimen.kind}.pt"
+
+
+def make_image_completion(scenario: Scenario) -> System:
+    """The ``image_completion`` block with the trained network for the specimen kind."""
+    from craniodrill.perception.image_net import predict
+    from craniodrill.perception.image_training import load_image_net
+    from craniodrill.systems.image_completion import ImageCompletion, Pinhole
+
+    path = image_weights_path(scenario)
+    if not path.is_file():
+        raise ScenarioError(
+            f"perception.image_weights: no checkpoint at {path} (train one with "
+            f"`craniodrill train image --kind {scenario.specimen.kind}`)"
+        )
+    try:
+        model = load_image_net(path, fuse=True)
+    except (ValueError, RuntimeError, KeyError) as error:
+        raise ScenarioError(f"perception.image_weights: {path}: {error}") from error
+    camera = scenario.perception.camera
+    planner = scenario.planner
+    pinhole = Pinhole(
+        X_R_C=camera_pose(),
+        focal_px=camera.width * camera.working_distance / camera.field_of_view_width,
+        principal_point=((camera.width - 1) / 2.0, (camera.height - 1) / 2.0),
+    )
+    return ImageCompletion(
+        lambda frame: predict(model, frame), pinhole, (camera.width, camera.height),
+        center=np.asarray(planner.center, dtype=float), diameter=planner.diameter,
+        height=float(nominal_apex(make_arm_plant())[2]), n=planner.n, m=planner.m,
+        rate_hz=camera.rate_hz, occlusion_radius=scenario.perception.image_occlusion_radius,
     )
 
 
@@ -102,7 +142,12 @@ def add_controller(
         "plane_fit",
         lambda: PlaneFit(
             center, planner.diameter, planner.n, planner.plane_fit_min_points,
-            planner.plane_fit_min_arc, enabled=planner.plane_fit,
+            planner.plane_fit_min_arc, enabled=planner.plane_fit, rate_hz=planner.rate_hz,
+            margin_sigmas=planner.plane_fit_margin_sigmas,
+            sigma_floor=planner.plane_fit_sigma_floor,
+            reach=planner.plane_fit_reach if planner.plane_fit_reach >= 0 else np.inf,
+            max_residual=planner.plane_fit_max_residual,
+            fit_heights=planner.plane_fit_heights,
         ),
     )
     z_planner = block(

@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from craniodrill.systems.camera import CameraConfig
 from craniodrill.systems.force_sensor import ForceSensorConfig
 from craniodrill.systems.ik import IkConfig
 from craniodrill.systems.observer import ObserverConfig
@@ -32,7 +33,15 @@ from craniodrill.systems.supervisor import SupervisorConfig
 class PerceptionConfig:
     # image | image_force | oracle (ground truth sampled like the camera, for tests).
     mode: str = "oracle"
-    camera_rate_hz: float = 10.0  # camera frame rate in simulation, Hz
+    # The simulated microscope (its frame rate also paces the oracle's progress bar).
+    camera: CameraConfig = dc.field(default_factory=CameraConfig)
+    # Render camera frames in oracle mode too (datasets; costs ~7 ms a frame).
+    camera_in_oracle: bool = False
+    # The image network's checkpoint ("": the shipped models/image_net_<kind>.pt).
+    image_weights: str = ""
+    # Image mode: bar points closer than this (xy) to the tip are taken as under the
+    # drill, besides those the network marks as drill, m.
+    image_occlusion_radius: float = 0.5e-3
     # Points of the circle closer than this (xy) to the drill tip are hidden under the
     # drill in the camera's view, m.
     occlusion_radius: float = 0.002
@@ -54,6 +63,19 @@ class PlannerConfig:
     plane_fit_min_arc: float = 1.0
     # ... and at least this many of them.
     plane_fit_min_points: int = 8
+    # Untouched points move down to the plane plus this many standard deviations of its
+    # prediction there (plane_fit.py rule 4) ...
+    plane_fit_margin_sigmas: float = 2.0
+    # ... the fit's residual spread counted at least this, m.
+    plane_fit_sigma_floor: float = 5.0e-6
+    # Heights the plane is fitted through: current (the touched points' present heights,
+    # the paper's rule) or first_touch (their heights when first seen touched).
+    plane_fit_heights: str = "current"
+    # No plane when the touched points scatter about it by more than this (RMS), m ...
+    plane_fit_max_residual: float = 10.0e-6
+    # ... and only untouched points this close (along the circle) to a touched one move
+    # onto it, rad (a negative value: no limit).
+    plane_fit_reach: float = -1.0
 
 
 @dc.dataclass
@@ -101,6 +123,7 @@ class Scenario:
 CHOICES: dict[str, tuple[str, ...]] = {
     "specimen.kind": ("egg", "mouse"),
     "perception.mode": ("image", "image_force", "oracle"),
+    "planner.plane_fit_heights": ("current", "first_touch"),
 }
 
 

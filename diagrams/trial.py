@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort, System
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, OutputPort, System
 from pydrake.systems.primitives import ConstantVectorSource
 from tqdm import tqdm
 
@@ -147,13 +147,15 @@ def run_trial(
     meshcat: Meshcat | None = None,
     replace: dict[str, System] | None = None,
     tap: Callable[[DiagramBuilder, dict[str, OutputPort]], dict[str, OutputPort]] | None = None,
+    on_chunk: Callable[[TrialDiagram, Context], None] | None = None,
 ) -> dict:
     """Simulates one trial; returns (and writes to ``out_dir/summary.json``) its summary.
-    ``replace`` and ``tap`` as in ``build_trial``."""
+    ``replace`` and ``tap`` as in ``build_trial``; ``on_chunk(trial, root_context)`` is
+    called after every half second of simulated time (recorders, datasets)."""
     log_path = out_dir / SIGNAL_LOG if out_dir is not None else None
     trial = build_trial(scenario, meshcat=meshcat, replace=replace, log_path=log_path, tap=tap)
     try:
-        summary = _simulate(trial, scenario, meshcat is not None)
+        summary = _simulate(trial, scenario, meshcat is not None, on_chunk)
     finally:
         if trial.log is not None:
             trial.log.close()
@@ -163,7 +165,10 @@ def run_trial(
     return summary
 
 
-def _simulate(trial: TrialDiagram, scenario: Scenario, realtime: bool) -> dict:
+def _simulate(
+    trial: TrialDiagram, scenario: Scenario, realtime: bool,
+    on_chunk: Callable[[TrialDiagram, Context], None] | None = None,
+) -> dict:
     simulator = Simulator(trial.diagram)
     if realtime:
         simulator.set_target_realtime_rate(1.0)
@@ -183,6 +188,8 @@ def _simulate(trial: TrialDiagram, scenario: Scenario, realtime: bool) -> dict:
     ) as bar:
         while root.get_time() < end_time - 1e-9:
             simulator.AdvanceTo(min(end_time, root.get_time() + chunk))
+            if on_chunk is not None:
+                on_chunk(trial, root)
             status = status_port.Eval(supervisor_context)
             numbers = specimen.summary(specimen_context)
             bar.set_postfix_str(

@@ -1,5 +1,6 @@
 """The simulated world around the station: the specimen, the force sensor under the
-clamp and the observer who stops a trial on significant membrane damage.
+clamp, the microscope camera above it (image modes, or ``perception.camera_in_oracle``)
+and the observer who stops a trial on significant membrane damage.
 
 Only the world (and the oracle completion block) reads ground truth.
 """
@@ -8,10 +9,12 @@ from __future__ import annotations
 
 import dataclasses as dc
 
+import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
 
 from craniodrill.diagrams.scenario import Scenario
-from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex
+from craniodrill.diagrams.workcell import CAMERA_FRAME, make_arm_plant, nominal_apex
+from craniodrill.systems.camera import Camera, CameraModel
 from craniodrill.systems.force_sensor import ForceSensor
 from craniodrill.systems.observer import Observer
 from craniodrill.systems.specimen import Specimen, SpecimenModel
@@ -23,14 +26,29 @@ class World:
     specimen: Specimen
     force_sensor: ForceSensor
     observer: Observer
+    camera: Camera | None = None
 
     def sources(self) -> dict[str, OutputPort]:
         """The world's signals under the names the controller reads."""
-        return {
+        sources = {
             "force_sensor.force": self.force_sensor.GetOutputPort("force"),
             "specimen.completion_true": self.specimen.GetOutputPort("completion_true"),
             "e_stop": self.observer.GetOutputPort("intervened"),
         }
+        if self.camera is not None:
+            sources["camera.rgb_image"] = self.camera.GetOutputPort("rgb_image")
+        return sources
+
+
+def camera_pose() -> np.ndarray:
+    """X_R_C of the work cell's ``top_camera`` frame (4 x 4)."""
+    plant = make_arm_plant()
+    pose = plant.GetFrameByName(CAMERA_FRAME).CalcPoseInWorld(plant.CreateDefaultContext())
+    return pose.GetAsMatrix4()
+
+
+def needs_camera(scenario: Scenario) -> bool:
+    return scenario.perception.mode != "oracle" or scenario.perception.camera_in_oracle
 
 
 def make_specimen_model(scenario: Scenario) -> SpecimenModel:
@@ -60,4 +78,14 @@ def add_world(
     builder.Connect(
         specimen.GetOutputPort("membrane_depth"), observer.GetInputPort("membrane_depth")
     )
-    return World(model=model, specimen=specimen, force_sensor=force_sensor, observer=observer)
+    camera = None
+    if needs_camera(scenario):
+        camera = builder.AddSystem(
+            Camera(CameraModel(model, camera_pose(), scenario.perception.camera))
+        )
+        builder.Connect(station.GetOutputPort("arm.tool_pose"), camera.GetInputPort("tip_pose"))
+        builder.Connect(
+            specimen.GetOutputPort("specimen_state"), camera.GetInputPort("specimen_state")
+        )
+    return World(model=model, specimen=specimen, force_sensor=force_sensor, observer=observer,
+                 camera=camera)

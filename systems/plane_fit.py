@@ -13,10 +13,33 @@ The exact rule implemented here (``plane_offsets``):
    a plane through a short arc is poorly determined and its tilt would throw the far
    side of the circle around.
 3. Otherwise fit z = alpha x + beta y + gamma (least squares over the touched points, x, y
-   in F_R) and set, for every UNTOUCHED point, o_z,i = min(0, alpha x_i + beta y_i + gamma
-   - z_i): an untouched point above the plane moves down onto it, one below stays (moving
-   up would give back descent already made, and the plane is only an estimate of where
-   the surface is). Touched points get o_z,i = 0: their own completion governs them.
+   in F_R, z their present heights: the paper's rule) and set, for every UNTOUCHED point,
+   o_z,i = min(0, alpha x_i + beta y_i + gamma + k s_i - z_i): an untouched point above
+   the plane (plus its margin) moves down onto it, one below stays (moving up would give
+   back descent already made). Touched points get o_z,i = 0: their own completion
+   governs them.
+4. The margin k s_i is the plane's prediction interval at point i: ``s_i = sigma
+   sqrt(1 + x_i^T (A^T A)^-1 x_i)`` with A the fit's design matrix, ``sigma`` the fit's
+   residual standard deviation (at least ``sigma_floor``) and k ``margin_sigmas``: the
+   less the fit vouches for a point (far from the touched arc, scattered heights), the
+   farther above the plane it stops.
+5. If the residual standard deviation exceeds ``max_residual``, the touched points do
+   not lie on a plane and there is none (o_z = 0, the plane output NaN).
+6. Optionally (``reach``, rad; default no limit) only untouched points within that arc
+   of a touched point move: the plane is trusted near where it was measured.
+
+Alternative heights (``fit_heights=first_touch``): each point's height when it was first
+seen touched, which ``PlaneFit`` records, an estimate of the surface rather than of the
+groove. Measured here it sits above the surface where the 32-point progress bar's
+interpolation marks points touched that are not, the plane then predicts the low side
+too high, and drilling a tilted egg was no faster than without plane fitting; so the
+default is the paper's rule.
+
+What rules 4-6 guard against, measured here: on a tight mouse skull (curvature radius
+6-7 mm) the ring is not planar (it rises and falls twice round the circle), and a plane
+from the first radian or two of touched arc put untouched points up to 0.2 mm (present
+heights) or 0.8 mm (first-touch heights) below the real surface, where the burr then
+meets uncut bone at full feed and the force limit stops the trial.
 
 Units: x, y, z and o_z in m (F_R); alpha, beta dimensionless slopes; gamma in m.
 """
@@ -82,11 +105,20 @@ def plane_offsets(
     min_points: int,
     min_arc: float,
     center: Sequence[float] | None = None,
+    surface_z: np.ndarray | None = None,
+    margin_sigmas: float = 0.0,
+    sigma_floor: float = 0.0,
+    reach: float = np.inf,
+    max_residual: float = np.inf,
 ) -> tuple[np.ndarray, Plane | None]:
     """The offsets o_z (n,) m and the plane (or None) by the rule in the module docstring.
-
     ``xy`` (n, 2) m, ``z`` (n,) m, ``c`` (n,) completion; ``center`` (m) defaults to the
-    mean of ``xy``. Non-finite c_i count as untouched.
+    mean of ``xy``; ``surface_z`` (n,) m, the heights the plane is fitted through at the
+    touched points (default ``z``: their present heights); ``margin_sigmas`` (k, 1) and
+    ``sigma_floor`` (m) set the margin of rule 4 (default 0: onto the plane itself);
+    ``max_residual`` (m) is rule 5's bound; ``reach`` (rad) limits rule 6 (default: every
+    untouched point moves).
+    Non-finite c_i count as untouched.
     """
     xy = np.asarray(xy, dtype=float)
     z = np.asarray(z, dtype=float)
@@ -98,14 +130,56 @@ def plane_offsets(
     phi = np.arctan2(xy[:, 1] - reference[1], xy[:, 0] - reference[0])
     if touched_arc(phi, touched) < min_arc:
         return offsets, None
-    plane = fit_plane(xy, z, touched, reference)
+    heights = z if surface_z is None else np.asarray(surface_z, dtype=float)
+    plane = fit_plane(xy, heights, touched, reference)
     if plane is None:
+        return offsets, None
+    if residual_sigma(xy, heights, touched, plane) > max_residual:
         return offsets, None
     alpha, beta, gamma = plane
     on_plane = alpha * xy[:, 0] + beta * xy[:, 1] + gamma
-    untouched = ~touched
-    offsets[untouched] = np.minimum(0.0, on_plane[untouched] - z[untouched])
+    margin = margin_sigmas * prediction_spread(xy, heights, touched, plane, reference,
+                                               sigma_floor)
+    moving = ~touched & (angular_distance_to(phi, touched) <= reach)
+    offsets[moving] = np.minimum(0.0, (on_plane + margin - z)[moving])
     return offsets, plane
+
+
+def angular_distance_to(phi: np.ndarray, touched: np.ndarray) -> np.ndarray:
+    """(n,) rad: each angle's distance along the circle to the nearest touched angle."""
+    marks = np.sort(np.mod(phi[touched], TWO_PI))
+    angles = np.mod(phi, TWO_PI)
+    after = np.searchsorted(marks, angles) % marks.size
+    gap_after = np.mod(marks[after] - angles, TWO_PI)
+    gap_before = np.mod(angles - marks[after - 1], TWO_PI)
+    return np.minimum(gap_after, gap_before)
+
+
+def residual_sigma(xy: np.ndarray, z: np.ndarray, touched: np.ndarray, plane: Plane) -> float:
+    """The fit's residual standard deviation over the touched points (n - 3 degrees of
+    freedom), m."""
+    alpha, beta, gamma = plane
+    residual = z[touched] - (alpha * xy[touched, 0] + beta * xy[touched, 1] + gamma)
+    dof = max(int(np.count_nonzero(touched)) - 3, 1)
+    return float(np.sqrt(np.sum(residual**2) / dof))
+
+
+def prediction_spread(
+    xy: np.ndarray,
+    z: np.ndarray,
+    touched: np.ndarray,
+    plane: Plane,
+    center: Sequence[float],
+    sigma_floor: float,
+) -> np.ndarray:
+    """(n,) m: the standard deviation of the plane's prediction of a new height at each
+    point, ``sigma sqrt(1 + x_i^T (A^T A)^-1 x_i)`` (rule 4 of the module docstring)."""
+    sigma = max(residual_sigma(xy, z, touched, plane), float(sigma_floor))
+    relative = xy - np.asarray(center, dtype=float)
+    design = np.column_stack([relative, np.ones(len(relative))])
+    normal_inverse = np.linalg.pinv(design[touched].T @ design[touched])
+    leverage = np.einsum("ij,jk,ik->i", design, normal_inverse, design)
+    return sigma * np.sqrt(1.0 + np.maximum(leverage, 0.0))
 
 
 class PlaneFit(LeafSystem):
@@ -127,6 +201,10 @@ class PlaneFit(LeafSystem):
     - ``plane`` (3): alpha, beta (dimensionless slopes), gamma (m) of
       z = alpha x + beta y + gamma in F_R; NaN when there is no plane.
 
+    The discrete state ``first_touch_z`` (n, m; NaN until then) holds each point's height
+    at the first periodic update (``rate_hz``) that saw it touched; the plane is fitted
+    through those heights, and a point once touched stays touched for the fit.
+
     Direct feedthrough on purpose: both outputs are computed from the current inputs in
     the output calc (a 3-parameter least squares over n points, cheap), not kept in
     periodic state. ``z_planner``'s periodic update pulls ``o_z`` computed from the very
@@ -147,6 +225,12 @@ class PlaneFit(LeafSystem):
         min_points: int,
         min_arc: float,
         enabled: bool = True,
+        rate_hz: float = 30.0,
+        margin_sigmas: float = 2.0,
+        sigma_floor: float = 5e-6,
+        reach: float = np.inf,
+        max_residual: float = 10e-6,
+        fit_heights: str = "current",
     ):
         super().__init__()
         self._center = np.asarray(center, dtype=float)
@@ -154,19 +238,43 @@ class PlaneFit(LeafSystem):
         self._min_points = int(min_points)
         self._min_arc = float(min_arc)
         self._enabled = bool(enabled)
+        self._margin_sigmas = float(margin_sigmas)
+        self._sigma_floor = float(sigma_floor)
+        self._reach = float(reach)
+        self._max_residual = float(max_residual)
+        if fit_heights not in ("current", "first_touch"):
+            raise ValueError(f"plane_fit: fit_heights must be current or first_touch, "
+                             f"got {fit_heights!r}")
+        self._first_touch_fit = fit_heights == "first_touch"
         self._c = self.DeclareVectorInputPort("c", n)
         self._z_points = self.DeclareVectorInputPort("z_points", n)
+        self._first_touch = self.DeclareDiscreteState(np.full(n, np.nan))
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._record_first_touch)
         self.DeclareVectorOutputPort("o_z", n, self._calc_offsets)
         self.DeclareVectorOutputPort("plane", 3, self._calc_plane)
 
+    def _record_first_touch(self, context: Context, discrete_state) -> None:
+        first = context.get_discrete_state(self._first_touch).value()
+        touched = np.nan_to_num(self._c.Eval(context), nan=0.0) > 0.0
+        new = touched & np.isnan(first)
+        if new.any():
+            first = first.copy()
+            first[new] = self._z_points.Eval(context)[new]
+            discrete_state.set_value(self._first_touch, first)
+
     def _fit(self, context: Context) -> tuple[np.ndarray, Plane | None]:
+        first = context.get_discrete_state(self._first_touch).value()
+        z = self._z_points.Eval(context)
+        seen = ~np.isnan(first)
+        # Touched: seen touched at an update (sticky), or touched right now (its first
+        # touch is recorded at the next update; until then its present height stands in).
+        c = np.where(seen, 1.0, np.nan_to_num(self._c.Eval(context), nan=0.0))
         return plane_offsets(
-            self._xy,
-            self._z_points.Eval(context),
-            self._c.Eval(context),
-            self._min_points,
-            self._min_arc,
-            self._center,
+            self._xy, z, c, self._min_points, self._min_arc, self._center,
+            surface_z=np.where(seen, first, z) if self._first_touch_fit else z,
+            margin_sigmas=self._margin_sigmas,
+            sigma_floor=self._sigma_floor, reach=self._reach,
+            max_residual=self._max_residual,
         )
 
     def _calc_offsets(self, context: Context, output: BasicVector) -> None:

@@ -57,9 +57,14 @@ falls to the membrane's few mN once a point is through. A vertical tool on a slo
 shell cuts through on the uphill side of the groove first, so the membrane is touched
 (mouse: 15-30 um) before the centre line is through: the mouse is the harder specimen.
 
-Ground truth: completion ``c = removed / vertical thickness`` in [0, 1] per cell and at
-the n circle points (middle row; exactly 1 once cut through). Only the oracle, the
-observer, the camera renderer and the summary may read it; no controller block.
+Ground truth: completion ``c = removed / vertical thickness`` in [0, 1] per cell (exactly
+1 once cut through); at the n circle points, the largest cell completion across the
+groove within ``groove_truth_half_width`` of the centre line, since a point is through
+once its groove shows the membrane anywhere across it, which is what a camera (and an
+annotator) sees, and the patch separates along it. On a level shell that is the centre
+line; on a steep skull it is the uphill wall, which a vertical burr breaks first. Only
+the oracle, the observer, the camera renderer and the summary may read it; no controller
+block.
 
 State in the Context (``Specimen``): one abstract state value, a ``SpecimenState``. Drake
 deep-copies abstract state twice per unrestricted update (into the scratch state and
@@ -170,6 +175,10 @@ class SpecimenConfig:
     initial_gap: list[float] = dc.field(
         default_factory=lambda: [0.1e-3, 0.5e-3]
     )  # seeded start height of the tip above the highest surface point, m
+    # Half-width of the groove cross-section over which a circle point's ground-truth
+    # completion is taken (the largest cell there), m: ~0.6 a, where on a steep skull the
+    # uphill wall of the groove breaks through first.
+    groove_truth_half_width: float = 0.15e-3
     # Outcome thresholds (judge_outcome) ----------------------------------------------------
     success_cut_level: float = 0.8  # a ring point counts as cut at this completion, 1
     success_fraction: float = 0.75  # cut points needed for the patch to come out, fraction
@@ -399,7 +408,9 @@ class SpecimenState:
 
     def __init__(self, grid: _CowGrid, n_points: int, n_bleeds: int):
         self.grid = grid
-        self.point_removed = np.zeros(n_points)  # removed depth at the circle points, m
+        # Ground-truth completion at the circle points: the largest over the groove's
+        # cross-section (``groove_truth_half_width``), in [0, 1].
+        self.point_completion = np.zeros(n_points)
         self.previous_center: tuple[float, float, float] | None = None  # last ball centre, m
         self.elapsed = 0.0  # time stepped so far, s
         self.max_membrane_depth = 0.0  # largest membrane depth (penetration + wear), m
@@ -417,7 +428,7 @@ class SpecimenState:
         twin = SpecimenState.__new__(SpecimenState)
         twin.__dict__.update(self.__dict__)
         twin.grid = self.grid.__deepcopy__(memo)
-        twin.point_removed = self.point_removed.copy()
+        twin.point_completion = self.point_completion.copy()
         twin.bleeding_active = self.bleeding_active.copy()
         twin.bleeding_start = self.bleeding_start.copy()
         return twin
@@ -453,6 +464,7 @@ class SpecimenModel:
         self._make_thickness_and_stiffness()
         self._make_bleeding_sites()
         self._pad = int(np.ceil(self._half_width_cells())) * 2 + 3
+        self._groove_rows = int(round(config.groove_truth_half_width / self.radial_step))
         constants = np.stack(
             [
                 self.grid_x,
@@ -795,21 +807,24 @@ class SpecimenModel:
     def _update_points(
         self, st: SpecimenState, first: int, width: int, row_low: int, row_high: int, removed
     ) -> None:
-        if not row_low <= self.middle_row <= row_high:
+        low = max(row_low, self.middle_row - self._groove_rows)
+        high = min(row_high, self.middle_row + self._groove_rows)
+        if low > high:
             return
         per_point = self.config.grid_cells_per_point
         column0 = (-first) % per_point
         if column0 >= width:
             return
-        values = removed[self.middle_row - row_low, column0::per_point]
-        point0 = ((first + column0) % self.n_angular) // per_point
-        head = min(values.size, self.n - point0)
-        st.point_removed[point0 : point0 + head] = values[:head]
-        st.point_removed[: values.size - head] = values[head:]
+        band = removed[low - row_low : high - row_low + 1, column0::per_point]
+        columns = (first + column0 + per_point * np.arange(band.shape[1])) % self.n_angular
+        completion = _completion(band, self.vertical_thickness[low : high + 1, columns])
+        points = columns // per_point
+        st.point_completion[points] = np.maximum(
+            st.point_completion[points], completion.max(axis=0)
+        )
         if st.bleeding_active.size:
-            completion = st.point_removed / self.point_thickness()
             starting = ~st.bleeding_active & (
-                completion[self.bleeding_points] >= self.bleeding_onset
+                st.point_completion[self.bleeding_points] >= self.bleeding_onset
             )
             st.bleeding_start[starting] = st.elapsed
             st.bleeding_active |= starting
@@ -818,9 +833,11 @@ class SpecimenModel:
     # -- ground truth ----------------------------------------------------------------------
 
     def completion_at_points(self, state: SpecimenState | None = None) -> np.ndarray:
-        """(n,) ground-truth completion c_i in [0, 1] at the circle points."""
+        """(n,) ground-truth completion c_i in [0, 1] at the circle points: the largest
+        cell completion across the groove within ``groove_truth_half_width`` of the centre
+        line (a point is through once its groove shows the membrane anywhere across it)."""
         st = self.state if state is None else state
-        return _completion(st.point_removed, self.point_thickness())
+        return st.point_completion.copy()
 
     def removed_depth_map(self, state: SpecimenState | None = None) -> np.ndarray:
         """(n_radial, n_angular) removed vertical depth per cell, m."""
@@ -964,7 +981,9 @@ class Specimen(LeafSystem):
     - ``contact_summary`` (4): last update's shell interference volume (m^3), shell and
       membrane contact areas (m^2), deepest current penetration below the shell (m).
     - ``completion_map`` (abstract (n_radial, n_angular) ndarray): completion per grid
-      cell, for the synthetic camera (ground truth; world blocks only).
+      cell (ground truth; world blocks only).
+    - ``specimen_state`` (abstract ``SpecimenState``): a copy of the whole state (a cheap
+      copy-on-write one), for the simulated camera, which renders it.
 
     A periodic unrestricted update at ``update_hz`` steps the model with the tip pose
     into the abstract state (a ``SpecimenState``; copy-on-write grid, module docstring).
@@ -990,6 +1009,12 @@ class Specimen(LeafSystem):
             "completion_map",
             lambda: AbstractValue.Make(np.zeros((model.n_radial, model.n_angular))),
             self._calc_completion_map,
+            from_state,
+        )
+        self.DeclareAbstractOutputPort(
+            "specimen_state",
+            lambda: AbstractValue.Make(model.initial_state()),
+            self._calc_specimen_state,
             from_state,
         )
 
@@ -1019,6 +1044,9 @@ class Specimen(LeafSystem):
 
     def _calc_completion_map(self, context: Context, output) -> None:
         output.set_value(self.model.completion_map(self.specimen_state(context)))
+
+    def _calc_specimen_state(self, context: Context, output) -> None:
+        output.set_value(self.specimen_state(context).__deepcopy__({}))
 
     def summary(self, context: Context) -> dict:
         """Ground-truth summary numbers from this system's context (SI units)."""

@@ -15,7 +15,8 @@ def _run(*args, check=True):
 
 def test_help_lists_the_commands():
     out = _run("--help").stdout
-    for command in ("simulate", "inspect", "scenario"):
+    for command in ("simulate", "inspect", "scenario", "sweep", "benchmark", "dataset", "train",
+                    "evaluate"):
         assert command in out
 
 
@@ -50,3 +51,19 @@ def test_simulate_writes_summary_json_and_log(tmp_path):
                 "cut_through_fraction", "max_membrane_depth_um", "specimen", "perception_mode"):
         assert key in summary
     assert summary["specimen"] == "egg"
+
+
+def test_perception_commands_name_what_is_missing(tmp_path):
+    """train / evaluate without a dataset, and image mode without weights: one line that
+    names the file, exit code 2."""
+    for args in (
+        ("train", "image", "--kind", "egg", "--data", str(tmp_path / "none")),
+        ("evaluate", "image", "--kind", "mouse", "--data", str(tmp_path / "none"),
+         "--out", str(tmp_path / "eval")),
+        ("simulate", "--set", "perception.mode=image", "--set",
+         f"perception.image_weights={tmp_path / 'missing.pt'}", "--out", str(tmp_path / "s")),
+    ):
+        result = _run(*args, check=False)
+        assert result.returncode == 2, result.stderr
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(tmp_path) in lines[0], result.stderr

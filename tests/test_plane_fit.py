@@ -4,10 +4,19 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from craniodrill.systems.plane_fit import PlaneFit, fit_plane, plane_offsets, touched_arc
+from craniodrill.systems.plane_fit import (
+    PlaneFit,
+    angular_distance_to,
+    fit_plane,
+    plane_offsets,
+    prediction_spread,
+    touched_arc,
+)
 from craniodrill.systems.spline import circle_angles, circle_points_xy
 from craniodrill.systems.z_planner import ZPlanner
 
@@ -107,9 +116,12 @@ def test_arc_threshold_counts_spread_not_number():
     assert touched_arc(PHI, c > 0) == pytest.approx(200 * 2 * math.pi / N)
 
 
-def _plane_fit_diagram(enabled: bool):
+def _plane_fit_diagram(enabled: bool, fit_heights: str = "first_touch"):
     builder = DiagramBuilder()
-    fit = builder.AddSystem(PlaneFit(CENTER, DIAMETER, N, 8, 1.0, enabled=enabled))
+    fit = builder.AddSystem(
+        PlaneFit(CENTER, DIAMETER, N, 8, 1.0, enabled=enabled, margin_sigmas=0.0,
+                 fit_heights=fit_heights)
+    )
     builder.ExportInput(fit.GetInputPort("c"), "c")
     builder.ExportInput(fit.GetInputPort("z_points"), "z_points")
     builder.ExportOutput(fit.GetOutputPort("o_z"), "o_z")
@@ -137,10 +149,38 @@ def test_leaf_system_outputs_offsets_and_plane():
     np.testing.assert_allclose(plane, [ALPHA, BETA, GAMMA], rtol=1e-9, atol=1e-12)
     offsets = diagram.GetOutputPort("o_z").Eval(context)
     np.testing.assert_allclose(offsets[c == 0], -1e-3, rtol=0, atol=1e-12)
-    # No touched points: no plane.
+    # The touched points have descended 0.2 mm since: the plane stays where they were
+    # first touched (the surface), and untouched points are still moved onto it.
+    descended = np.where(c > 0, z - 0.2e-3, z)
+    diagram.GetInputPort("z_points").FixValue(context, descended)
+    simulator.AdvanceTo(0.2)
+    plane = diagram.GetOutputPort("plane").Eval(context)
+    np.testing.assert_allclose(plane, [ALPHA, BETA, GAMMA], rtol=1e-9, atol=1e-12)
+    # Touched stays touched: a completion that drops back to 0 keeps its first touch.
     diagram.GetInputPort("c").FixValue(context, np.zeros(N))
-    assert np.all(np.isnan(diagram.GetOutputPort("plane").Eval(context)))
-    np.testing.assert_array_equal(diagram.GetOutputPort("o_z").Eval(context), np.zeros(N))
+    np.testing.assert_allclose(diagram.GetOutputPort("plane").Eval(context), plane, atol=1e-15)
+    # A fresh context with no touched points: no plane, zero offsets.
+    fresh = diagram.CreateDefaultContext()
+    diagram.GetInputPort("c").FixValue(fresh, np.zeros(N))
+    diagram.GetInputPort("z_points").FixValue(fresh, z)
+    assert np.all(np.isnan(diagram.GetOutputPort("plane").Eval(fresh)))
+    np.testing.assert_array_equal(diagram.GetOutputPort("o_z").Eval(fresh), np.zeros(N))
+
+
+def test_current_heights_rule_follows_the_touched_points_down():
+    """The paper's rule (fit_heights=current): the plane goes through the touched points'
+    present heights, so when they descend 0.2 mm the plane does too."""
+    diagram = _plane_fit_diagram(enabled=True, fit_heights="current")
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    z, c = _lifted_case()
+    diagram.GetInputPort("c").FixValue(context, c)
+    diagram.GetInputPort("z_points").FixValue(context, np.where(c > 0, z - 0.2e-3, z))
+    simulator.AdvanceTo(0.1)
+    plane = diagram.GetOutputPort("plane").Eval(context)
+    np.testing.assert_allclose(plane, [ALPHA, BETA, GAMMA - 0.2e-3], rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="fit_heights must be current or first_touch"):
+        PlaneFit(CENTER, DIAMETER, N, 8, 1.0, fit_heights="lowest")
 
 
 def test_disabled_leaf_system_outputs_zeros_and_nan():
@@ -163,7 +203,7 @@ def test_closed_loop_with_z_planner_lands_untouched_points_on_the_plane_once():
     z0, c = _lifted_case()
     builder = DiagramBuilder()
     planner = builder.AddSystem(ZPlanner(N, v_z, rate_hz, z0))
-    fit = builder.AddSystem(PlaneFit(CENTER, DIAMETER, N, 8, 1.0))
+    fit = builder.AddSystem(PlaneFit(CENTER, DIAMETER, N, 8, 1.0, margin_sigmas=0.0))
     builder.ExportInput(planner.GetInputPort("c"), "c_planner")
     builder.ExportInput(fit.GetInputPort("c"), "c_fit")
     builder.Connect(planner.GetOutputPort("z_points"), fit.GetInputPort("z_points"))
@@ -187,3 +227,83 @@ def test_closed_loop_with_z_planner_lands_untouched_points_on_the_plane_once():
     plane_z = _on_plane(XY)
     expected_untouched = plane_z[~touched] + periods * v_z * T
     np.testing.assert_allclose(z[~touched], expected_untouched, rtol=0, atol=1e-12)
+
+
+def test_margin_is_the_prediction_interval_by_hand():
+    """Four touched points at (+-r, 0), (0, +-r) with heights off the plane z = 0 by
+    +e, +e, -e, -e: the fit is z = 0 (the residuals cancel), sigma^2 = 4 e^2 / (4 - 3),
+    and (A^T A)^-1 = diag(1 / (2 r^2), 1 / (2 r^2), 1 / 4), so at the centre the spread is
+    sigma sqrt(1 + 1/4) and at a circle point sigma sqrt(1 + 1/2 + 1/4)."""
+    r, e = 4e-3, 10e-6
+    xy = np.array([[r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r], [0.0, 0.0], [r, 0.0]])
+    z = np.array([e, e, -e, -e, 1e-3, 1e-3])
+    touched = np.array([True, True, True, True, False, False])
+    plane = fit_plane(xy, z, touched, center=(0.0, 0.0))
+    np.testing.assert_allclose(plane, [0.0, 0.0, 0.0], atol=1e-15)
+    spread = prediction_spread(xy, z, touched, plane, (0.0, 0.0), sigma_floor=0.0)
+    sigma = 2.0 * e
+    assert spread[4] == pytest.approx(sigma * math.sqrt(1.25), rel=1e-12)
+    assert spread[5] == pytest.approx(sigma * math.sqrt(1.75), rel=1e-12)
+    # The floor replaces a residual spread below it.
+    floored = prediction_spread(xy, z, touched, plane, (0.0, 0.0), sigma_floor=1e-3)
+    assert floored[4] == pytest.approx(1e-3 * math.sqrt(1.25), rel=1e-12)
+    offsets, _ = plane_offsets(xy, z, np.where(touched, 0.5, 0.0), 4, 0.5, (0.0, 0.0),
+                               margin_sigmas=2.0)
+    assert offsets[4] == pytest.approx(2.0 * spread[4] - 1e-3, rel=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arc_points=st.integers(min_value=20, max_value=200), extra=st.integers(10, 120),
+       k=st.floats(0.5, 3.0))
+def test_margin_grows_as_the_touched_arc_shrinks(arc_points, extra, k):
+    """A plane extrapolated from a shorter arc vouches for less: its spread at every
+    untouched point is larger; untouched points land on the plane plus the margin, or
+    stay where they are if that is lower."""
+    z = _on_plane(XY)
+    short = np.arange(N) < arc_points
+    longer = np.arange(N) < arc_points + extra
+    plane = (ALPHA, BETA, GAMMA)
+    spread_short = prediction_spread(XY, z, short, plane, CENTER, sigma_floor=5e-6)
+    spread_long = prediction_spread(XY, z, longer, plane, CENTER, sigma_floor=5e-6)
+    assert np.all(spread_short[~longer] > spread_long[~longer])
+    lifted = z + 1e-3
+    offsets, fitted = plane_offsets(XY, lifted, np.where(short, 0.5, 0.0), 8, 0.1, CENTER,
+                                    surface_z=z, margin_sigmas=k, sigma_floor=5e-6)
+    landed = lifted + offsets
+    expected = np.minimum(lifted, z + k * spread_short)
+    np.testing.assert_allclose(landed[~short], expected[~short], rtol=0, atol=1e-12)
+
+
+def test_scattered_touched_points_give_no_plane():
+    """Rule 5: touched heights 30 um RMS off any plane (a rough, non-planar ring) -> no
+    plane and zero offsets; the same points within 1 um -> a plane."""
+    rng = np.random.default_rng(3)
+    c = np.where(np.arange(N) < 160, 0.5, 0.0)
+    lifted = _on_plane(XY) + 1e-3
+    rough = _on_plane(XY) + rng.normal(0.0, 30e-6, N)
+    offsets, plane = plane_offsets(XY, lifted, c, 8, 1.0, CENTER, surface_z=rough,
+                                   max_residual=10e-6)
+    assert plane is None
+    np.testing.assert_array_equal(offsets, np.zeros(N))
+    smooth = _on_plane(XY) + rng.normal(0.0, 1e-6, N)
+    offsets, plane = plane_offsets(XY, lifted, c, 8, 1.0, CENTER, surface_z=smooth,
+                                   max_residual=10e-6)
+    assert plane is not None
+    assert np.all(offsets[c == 0] < -0.9e-3)
+
+
+def test_angular_distance_and_reach_by_hand():
+    phi = circle_angles(N)
+    touched = np.zeros(N, dtype=bool)
+    touched[[0, 160]] = True  # at -pi and 0
+    step = 2.0 * math.pi / N
+    distance = angular_distance_to(phi, touched)
+    np.testing.assert_allclose(distance[[0, 1, 80, 159, 300]],
+                               [0.0, step, 80 * step, step, 20 * step], atol=1e-12)
+    c = np.zeros(N)
+    c[:100] = 0.5  # touched arc [-pi, -pi + 99 step]
+    lifted = _on_plane(XY) + 1e-3
+    offsets, _ = plane_offsets(XY, lifted, c, 8, 1.0, CENTER, surface_z=_on_plane(XY),
+                               reach=10 * step + 1e-9)
+    moved = np.flatnonzero(offsets < 0)
+    np.testing.assert_array_equal(moved, [*range(100, 110), *range(310, 320)])

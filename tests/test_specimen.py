@@ -321,7 +321,7 @@ def test_membrane_wears_while_the_spinning_burr_touches_it(flat_model_factory):
 
 def _with_completion(model: SpecimenModel, completion, membrane_depth=0.0) -> SpecimenModel:
     model.state = model.initial_state()
-    model.state.point_removed = np.asarray(completion, dtype=float) * model.point_thickness()
+    model.state.point_completion = np.asarray(completion, dtype=float)
     model.state.max_membrane_depth = membrane_depth
     return model
 
@@ -477,3 +477,21 @@ def test_leaf_system_in_air_reports_nothing(flat_model_factory):
     context = specimen.GetMyContextFromRoot(simulator.get_context())
     assert np.array_equal(specimen.GetOutputPort("reaction_force").Eval(context), np.zeros(3))
     assert specimen.GetOutputPort("completion_true").Eval(context).max() == 0.0
+
+
+def test_point_completion_is_the_largest_across_the_groove():
+    """On a tilted flat shell the groove's walls differ: the truth at each circle point is
+    the largest cell completion within groove_truth_half_width of the centre line (and
+    the centre line alone is below it where the uphill wall is deeper through)."""
+    model = SpecimenModel(flat_config(tilt_deg=25.0), APEX)
+    top = float(model.surface_height(np.array(R0), np.array(0.0)))
+    hold(model, (R0, 0.0, top - 150e-6), steps=2000)
+    completion = model.completion_map()
+    band = model._groove_rows
+    assert band == round(model.config.groove_truth_half_width / model.radial_step)
+    columns = np.arange(model.n) * model.config.grid_cells_per_point
+    rows = slice(model.middle_row - band, model.middle_row + band + 1)
+    expected = completion[rows][:, columns].max(axis=0)
+    np.testing.assert_allclose(model.completion_at_points(), expected, rtol=0, atol=1e-12)
+    centre = completion[model.middle_row, columns]
+    assert np.max(model.completion_at_points() - centre) > 0.01

@@ -1,0 +1,168 @@
+"""Image datasets from simulated trials (``craniodrill dataset image``).
+
+Each trial is a seeded specimen (``sweep.seeded_overrides``: tilt, curvature, thickness)
+drilled in oracle mode with the microscope camera on; its own camera nuisances are drawn
+per trial (optics blur, camera seed: lighting, white balance, exposure, dust), and a frame
+is kept every ``frame_period_s`` of simulated time, with its ground-truth 6-class RGB mask
+(``perception.annotation.CLASS_COLOURS``). The folder then holds, as the issue-4 contract
+says (``perception/image_training.py`` reads it; a labelling tool's export can too):
+
+    DIR/index.json      kind, image size, colour table, one entry per frame
+    DIR/frames/*.png    RGB frames
+    DIR/masks/*.png     6-class RGB masks, same size
+
+A frame's entry: ``image``, ``mask`` (paths relative to DIR), ``trial``, ``split``,
+``seed``, ``time_s``, ``circle_px`` (projected circle centre and radius, px) and
+``ring_half_width_px``. The split is 80/10/10 by trial (never by frame: frames of one
+trial are near-duplicates), drawn from a seeded permutation of the trials. The paper's
+augmentations (flip, rotate, crop, brightness/contrast) are applied at training time.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from craniodrill.perception.annotation import CLASS_COLOURS
+
+INDEX = "index.json"
+
+
+def split_of_trials(trials: int, seed: int = 0) -> list[str]:
+    """``train``/``val``/``test`` for each trial index, 80/10/10 (at least one val and one
+    test trial once there are three or more)."""
+    order = np.random.default_rng(seed).permutation(trials)
+    n_test = max(int(round(0.1 * trials)), 1 if trials >= 3 else 0)
+    n_val = max(int(round(0.1 * trials)), 1 if trials >= 3 else 0)
+    split = ["train"] * trials
+    for rank, trial in enumerate(order):
+        if rank < n_test:
+            split[trial] = "test"
+        elif rank < n_test + n_val:
+            split[trial] = "val"
+    return split
+
+
+def trial_overrides(kind: str, seed: int) -> list[str]:
+    """The specimen and camera nuisances of dataset trial ``seed``."""
+    from craniodrill.diagrams.sweep import seeded_overrides
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 4099]))
+    blur = rng.choice([0.0, 0.5, 0.8, 1.2, 1.8], p=[0.2, 0.3, 0.2, 0.2, 0.1])
+    return [
+        *seeded_overrides(kind, seed),
+        "perception.mode=oracle",
+        "perception.camera_in_oracle=true",
+        f"perception.camera.blur_sigma_px={blur:.2f}",
+        f"perception.camera.seed_offset={int(rng.integers(0, 10_000))}",
+    ]
+
+
+def record_trial(
+    kind: str, seed: int, trial: int, split: str, out_dir: str, frame_period_s: float,
+    max_time_s: float,
+) -> list[dict]:
+    """Runs one trial and writes its frames and masks; returns their index entries (a
+    picklable entry point for process pools)."""
+    from craniodrill.diagrams.scenario import load_scenario
+    from craniodrill.diagrams.trial import run_trial
+
+    scenario = load_scenario(overrides=[
+        *trial_overrides(kind, seed),
+        f"perception.camera.rate_hz={1.0 / frame_period_s}",
+        f"simulation.max_time_s={max_time_s}",
+        "simulation.progress=false",
+        "simulation.log_lcm=false",
+    ])
+    root_dir = Path(out_dir)
+    entries: list[dict] = []
+    seen = {"frames": 0}
+
+    def save_new_frame(trial_diagram, root_context) -> None:
+        camera = trial_diagram.world.camera
+        if camera.frames_rendered == seen["frames"]:
+            return
+        seen["frames"] = camera.frames_rendered
+        frame = camera.frame(camera.GetMyContextFromRoot(root_context))
+        name = f"t{trial:04d}_f{len(entries):04d}.png"
+        for folder, pixels in (("frames", frame.rgb), ("masks", frame.annotation)):
+            bgr = cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_RGB2BGR)
+            if not cv2.imwrite(str(root_dir / folder / name), bgr):
+                raise OSError(f"dataset: could not write {root_dir / folder / name}")
+        cx, cy, radius = camera.model.circle_px()
+        entries.append({
+            "image": f"frames/{name}", "mask": f"masks/{name}", "trial": trial,
+            "split": split, "seed": seed, "time_s": round(float(frame.time_s), 3),
+            "circle_px": [float(cx), float(cy), float(radius)],
+            "ring_half_width_px": float(camera.model.ring_half_width_px()),
+        })
+
+    run_trial(scenario, on_chunk=save_new_frame)
+    return entries
+
+
+def record_image_dataset(
+    kind: str,
+    trials: int,
+    out_dir: Path,
+    first_seed: int = 1000,
+    frame_period_s: float = 4.0,
+    max_time_s: float = 400.0,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Records ``trials`` seeded trials of ``kind`` into ``out_dir`` (module docstring);
+    returns the index (also written to ``out_dir/index.json``)."""
+    if kind not in ("egg", "mouse"):
+        raise ValueError(f"dataset: --kind must be egg or mouse, got {kind!r}")
+    if trials < 1:
+        raise ValueError(f"dataset: --trials must be at least 1, got {trials}")
+    out_dir = Path(out_dir)
+    for folder in ("frames", "masks"):
+        (out_dir / folder).mkdir(parents=True, exist_ok=True)
+    splits = split_of_trials(trials, first_seed)
+    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), frame_period_s, max_time_s)
+            for t in range(trials)]
+    frames: list[dict] = []
+    bar = tqdm(total=trials, unit="trial", disable=not progress, file=sys.stderr,
+               desc=f"dataset {kind}")
+    if workers <= 1:
+        for job in jobs:
+            frames += record_trial(*job)
+            bar.update()
+    else:
+        with ProcessPoolExecutor(workers, max_tasks_per_child=1) as pool:
+            for entries in pool.map(record_trial, *zip(*jobs, strict=True)):
+                frames += entries
+                bar.update()
+    bar.close()
+    index = make_index(kind, frames, _image_size(out_dir, frames))
+    (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
+    return index
+
+
+def make_index(kind: str, frames: Sequence[dict], image_size: Sequence[int]) -> dict:
+    frames = sorted(frames, key=lambda entry: entry["image"])
+    return {
+        "kind": kind,
+        "image_size": list(image_size),
+        "colour_table": {name: list(colour) for name, colour in CLASS_COLOURS.items()},
+        "frames": frames,
+        "counts": {split: sum(f["split"] == split for f in frames)
+                   for split in ("train", "val", "test")},
+        "note": "simulated: frames of the project's specimen and camera models",
+    }
+
+
+def _image_size(out_dir: Path, frames: Sequence[dict]) -> list[int]:
+    if not frames:
+        return [0, 0]
+    image = cv2.imread(str(out_dir / frames[0]["image"]), cv2.IMREAD_UNCHANGED)
+    return [int(image.shape[1]), int(image.shape[0])]

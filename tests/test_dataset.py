@@ -1,0 +1,63 @@
+"""The image dataset recorder: split by trial, files and masks as the contract says."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from craniodrill.diagrams.dataset import record_image_dataset, split_of_trials
+from craniodrill.perception.annotation import CLASS_COLOURS
+
+
+@given(trials=st.integers(min_value=3, max_value=200), seed=st.integers(0, 10_000))
+def test_split_is_80_10_10_by_trial(trials, seed):
+    split = split_of_trials(trials, seed)
+    assert len(split) == trials
+    counts = {name: split.count(name) for name in ("train", "val", "test")}
+    assert counts["val"] >= 1 and counts["test"] >= 1
+    assert counts["val"] == counts["test"] == max(round(0.1 * trials), 1)
+    assert split == split_of_trials(trials, seed)  # seeded
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dataset")
+    index = record_image_dataset("mouse", 3, out, frame_period_s=3.0, max_time_s=6.0,
+                                 workers=1, progress=False)
+    return out, index
+
+
+def test_recorded_frames_and_masks_follow_the_contract(tiny_dataset):
+    out, index = tiny_dataset
+    assert index == json.loads((out / "index.json").read_text())
+    assert index["kind"] == "mouse" and index["image_size"] == [640, 480]
+    # Frames at t = 0 and 3 s of each trial (the one due at the 6 s end is not rendered).
+    assert len(index["frames"]) == 3 * 2
+    allowed = {tuple(colour) for colour in CLASS_COLOURS.values()}
+    splits_of_trial: dict[int, set[str]] = {}
+    for entry in index["frames"]:
+        image = cv2.imread(str(out / entry["image"]))
+        mask = cv2.cvtColor(cv2.imread(str(out / entry["mask"])), cv2.COLOR_BGR2RGB)
+        assert image.shape == mask.shape == (480, 640, 3)
+        colours = {tuple(c) for c in np.unique(mask.reshape(-1, 3), axis=0)}
+        assert colours <= allowed
+        cx, cy, radius = entry["circle_px"]
+        assert abs(cx - 319.5) < 15 and abs(cy - 239.5) < 15 and 180 < radius < 240
+        splits_of_trial.setdefault(entry["trial"], set()).add(entry["split"])
+    assert all(len(splits) == 1 for splits in splits_of_trial.values())
+    assert {s.pop() for s in splits_of_trial.values()} == {"train", "val", "test"}
+    # The first frame of a trial: the drill is in view and nothing is cut yet.
+    first = cv2.cvtColor(cv2.imread(str(out / index["frames"][0]["mask"])), cv2.COLOR_BGR2RGB)
+    drill = np.all(first == CLASS_COLOURS["drill"], axis=-1)
+    assert 100 < np.count_nonzero(drill) < 20_000
+    assert np.all(first[~drill] == CLASS_COLOURS["drilled_0"])
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path):
+    with pytest.raises(ValueError, match="--trials must be at least 1"):
+        record_image_dataset("egg", 0, tmp_path)
+    with pytest.raises(ValueError, match="--kind must be egg or mouse"):
+        record_image_dataset("cat", 1, tmp_path)
