@@ -199,13 +199,13 @@ def _default_paths(args: argparse.Namespace, weights: str | None) -> tuple[Path,
 
 
 def _train(args: argparse.Namespace) -> int:
-    from craniodrill.perception.image_training import train_image_net
-
     data, out = _default_paths(args, args.out)
     if not (data / "index.json").is_file():
         print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
               f"`craniodrill dataset image --kind {args.kind} --out {data}`)", file=sys.stderr)
         return EXIT_USAGE
+    from craniodrill.perception.image_training import train_image_net
+
     metadata = train_image_net(data, out, steps=args.steps, seed=args.seed,
                                time_limit_s=args.time_limit)
     print(json.dumps({"out": str(out), "metrics": metadata.get("metrics"),
@@ -214,14 +214,14 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from craniodrill.perception.image_metrics import evaluate
-    from craniodrill.perception.image_training import load_image_net
-
     data, weights = _default_paths(args, args.weights)
     for path in (data / "index.json", weights):
         if not path.is_file():
             print(f"craniodrill: {path}: not found", file=sys.stderr)
             return EXIT_USAGE
+    from craniodrill.perception.image_metrics import evaluate
+    from craniodrill.perception.image_training import load_image_net
+
     model = load_image_net(weights)
     result = {"kind": args.kind, **evaluate(model, data, split=args.split, progress=True),
               "weights": str(weights), "dataset": str(data), "split": args.split,
