@@ -84,16 +84,16 @@ def image_weights_path(scenario: Scenario) -> Path:
 
 def make_image_completion(scenario: Scenario) -> System:
     """The ``image_completion`` block with the trained network for the specimen kind."""
-    from craniodrill.perception.image_net import predict
-    from craniodrill.perception.image_training import load_image_net
-    from craniodrill.systems.image_completion import ImageCompletion, Pinhole
-
     path = image_weights_path(scenario)
     if not path.is_file():
         raise ScenarioError(
             f"perception.image_weights: no checkpoint at {path} (train one with "
             f"`craniodrill train image --kind {scenario.specimen.kind}`)"
         )
+    from craniodrill.perception.image_net import predict
+    from craniodrill.perception.image_training import load_image_net
+    from craniodrill.systems.image_completion import ImageCompletion, Pinhole
+
     try:
         model = load_image_net(path, fuse=True)
     except (ValueError, RuntimeError, KeyError) as error:
