@@ -1,0 +1,228 @@
+"""Image-based completion: camera frame -> network -> progress bar ``c_image`` (paper
+Sec. III-A).
+
+Per frame, the network (``perception.image_net``) gives the drilling area's box and, over
+it, a completion map and a drill map, pasted back into the full frame. The progress bar
+then reads the completion map at the m points of the circle, projected into the image
+through the calibrated pinhole camera (``Pinhole``: the work cell's camera pose and the
+lens's intrinsics):
+
+- at each progress-bar point, the map is sampled on a small patch across the groove
+  (radial offsets within ``groove_half_width`` of the circle, at ``angular_samples``
+  angles within a third of the bar spacing); the point's reading is the largest value
+  across the groove (a point is through once its groove shows through anywhere across it,
+  as the specimen's ground truth defines it), the median along it;
+- a point is hidden under the drill when a predicted drill pixel lies on its patch or
+  its projection lies within ``occlusion_radius`` (m, on the specimen) of the tip's;
+  a hidden point keeps its last value;
+- the bar never decreases (the paper: drilling progress is monotone), and a frame with
+  no box (objectness below the network's threshold) changes nothing.
+
+Inference runs in a periodic unrestricted update at the camera's rate; the outputs copy
+from the state. The heat-map overlay (``overlay``) is drawn from the stored maps when
+pulled (for viewers only; nothing in the loop pulls it).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
+
+from craniodrill.systems.oracle_completion import progress_bar_indices
+
+
+@dc.dataclass(frozen=True)
+class Pinhole:
+    """A calibrated pinhole camera: pose X_R_C (4 x 4; +z the optical axis), focal length
+    (px) and principal point (px)."""
+
+    X_R_C: np.ndarray
+    focal_px: float
+    principal_point: tuple[float, float]
+
+    def project(self, points_R: np.ndarray) -> np.ndarray:
+        """(k, 2) pixels (u right, v down) of (k, 3) points in F_R, m."""
+        points = np.atleast_2d(points_R) - self.X_R_C[:3, 3]
+        in_camera = points @ self.X_R_C[:3, :3]  # R_CR p = (R_RC^T p)
+        uv = self.focal_px * in_camera[:, :2] / in_camera[:, 2:3]
+        return uv + np.asarray(self.principal_point)
+
+
+def bar_sample_points(
+    center: np.ndarray, radius: float, m: int, groove_half_width: float, radial_samples: int,
+    angular_samples: int, height: float,
+) -> np.ndarray:
+    """(m, angular, radial, 3) points in F_R (m) of each progress-bar point's patch."""
+    phi = -np.pi + 2.0 * np.pi * np.arange(m) / m
+    spread = (2.0 * np.pi / m) / 3.0
+    along = np.linspace(-0.5 * spread, 0.5 * spread, angular_samples)
+    across = np.linspace(-groove_half_width, groove_half_width, radial_samples)
+    angle = phi[:, None, None] + along[None, :, None]
+    r = radius + across[None, None, :]
+    x = center[0] + r * np.cos(angle)
+    y = center[1] + r * np.sin(angle)
+    return np.stack([x, y, np.full_like(x, height)], axis=-1)
+
+
+def read_progress_bar(
+    completion: np.ndarray, drill: np.ndarray, samples_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bar readings (m,) in [0, 1] and which points are covered by drill pixels (m,).
+
+    ``completion`` (H, W) float, ``drill`` (H, W) bool; ``samples_px`` (m, angular,
+    radial, 2) pixel coordinates. Reading: the median over angles of the largest value
+    across the groove. Samples off the frame read 0 and are not drill.
+    """
+    height, width = completion.shape
+    u = np.rint(samples_px[..., 0]).astype(int)
+    v = np.rint(samples_px[..., 1]).astype(int)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    u, v = np.clip(u, 0, width - 1), np.clip(v, 0, height - 1)
+    values = np.where(inside, completion[v, u], 0.0)
+    covered = np.any(inside & drill[v, u], axis=(1, 2))
+    reading = np.median(values.max(axis=2), axis=1)
+    return np.clip(reading, 0.0, 1.0), covered
+
+
+def update_bar(previous: np.ndarray, reading: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """The bar after one frame: hidden points hold, the rest never decrease."""
+    return np.where(hidden, previous, np.maximum(previous, reading))
+
+
+def heatmap_overlay(rgb: np.ndarray, completion: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The frame with the completion map as a JET heat map over it and the box drawn."""
+    heat = cv2.applyColorMap(np.uint8(np.clip(completion, 0, 1) * 255), cv2.COLORMAP_JET)
+    heat = cv2.cvtColor(heat, cv2.COLOR_BGR2RGB)
+    weight = (0.6 * (completion > 0.02))[..., None]
+    overlay = np.uint8(rgb * (1.0 - weight) + heat * weight)
+    if np.all(np.isfinite(box)):
+        x1, y1, x2, y2 = (int(round(b)) for b in box)
+        cv2.rectangle(overlay, (x1, y1), (x2, y2), (0, 255, 0), 2)
+    return overlay
+
+
+@dc.dataclass
+class _Seen:
+    """What the block keeps between frames (abstract state)."""
+
+    bar: np.ndarray  # (m,) progress bar
+    box: np.ndarray  # (4,) last box, px (NaN: none)
+    completion: np.ndarray  # (H, W) last completion map
+    drill: np.ndarray  # (H, W) last drill mask
+    rgb: np.ndarray  # (H, W, 3) last frame (for the overlay)
+
+
+class ImageCompletion(LeafSystem):
+    """The image network in the loop: frames in, progress bar ``c_image`` out.
+
+    .. pydrake_system::
+
+        name: image_completion
+        input_ports:
+        - rgb_image
+        - tip_pose
+        output_ports:
+        - c_image
+        - box
+        - drill_mask
+        - overlay
+
+    - ``rgb_image`` (abstract (H, W, 3) uint8 ndarray): the camera frame, RGB.
+    - ``tip_pose`` (abstract ``RigidTransform`` X_R_tip): the drill tip in F_R.
+    - ``c_image`` (m, 1): completion in [0, 1] at the progress-bar points.
+    - ``box`` (4, px): the drilling area (x1, y1, x2, y2); NaN before the first box.
+    - ``drill_mask`` (abstract (H, W) bool ndarray): the predicted drill pixels.
+    - ``overlay`` (abstract (H, W, 3) uint8 ndarray): frame + heat map + box (viewing).
+
+    ``predict(frame) -> Prediction`` is the deployed network (``perception.image_net.
+    predict`` bound to a loaded model); ``camera`` the calibrated ``Pinhole``; the circle
+    is ``center`` (2, m), ``diameter`` (m) at the nominal ``height`` (m, F_R; a 1 mm
+    error moves the projection by ~1 px); ``m`` bar points; ``rate_hz`` the frame rate.
+    """
+
+    def __init__(
+        self,
+        predict,
+        camera: Pinhole,
+        image_size: tuple[int, int],
+        center: np.ndarray,
+        diameter: float,
+        height: float,
+        n: int,
+        m: int,
+        rate_hz: float,
+        occlusion_radius: float = 0.5e-3,
+        groove_half_width: float = 0.15e-3,
+        radial_samples: int = 7,
+        angular_samples: int = 3,
+    ):
+        super().__init__()
+        progress_bar_indices(n, m)  # n must be a multiple of m
+        self._predict = predict
+        self._camera = camera
+        self._m = int(m)
+        width, height_px = image_size
+        center = np.asarray(center, dtype=float)
+        patch = bar_sample_points(center, 0.5 * diameter, m, groove_half_width, radial_samples,
+                                  angular_samples, height)
+        self._samples_px = camera.project(patch.reshape(-1, 3)).reshape(*patch.shape[:3], 2)
+        self._bar_xy = patch[:, angular_samples // 2, radial_samples // 2, :2]
+        self._occlusion_radius = float(occlusion_radius)
+        self._rgb = self.DeclareAbstractInputPort(
+            "rgb_image", AbstractValue.Make(np.zeros((height_px, width, 3), np.uint8))
+        )
+        self._tip_pose = self.DeclareAbstractInputPort(
+            "tip_pose", AbstractValue.Make(RigidTransform())
+        )
+        blank = _Seen(np.zeros(m), np.full(4, np.nan), np.zeros((height_px, width), np.float32),
+                      np.zeros((height_px, width), bool), np.zeros((height_px, width, 3), np.uint8))
+        self._seen = self.DeclareAbstractState(AbstractValue.Make(blank))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        from_state = {self.abstract_state_ticket(self._seen)}
+        self.DeclareVectorOutputPort(
+            "c_image", m, lambda c, out: out.SetFromVector(self._state(c).bar), from_state
+        )
+        self.DeclareVectorOutputPort(
+            "box", 4, lambda c, out: out.SetFromVector(self._state(c).box), from_state
+        )
+        self.DeclareAbstractOutputPort(
+            "drill_mask", lambda: AbstractValue.Make(blank.drill),
+            lambda c, out: out.set_value(self._state(c).drill), from_state,
+        )
+        self.DeclareAbstractOutputPort(
+            "overlay", lambda: AbstractValue.Make(blank.rgb),
+            lambda c, out: out.set_value(self._overlay(c)), from_state,
+        )
+
+    def _state(self, context: Context) -> _Seen:
+        return context.get_abstract_state(self._seen).get_value()
+
+    def _overlay(self, context: Context) -> np.ndarray:
+        seen = self._state(context)
+        return heatmap_overlay(seen.rgb, seen.completion, seen.box)
+
+    def _update(self, context: Context, state: State) -> EventStatus:
+        previous = self._state(context)
+        frame = self._rgb.Eval(context)
+        if not frame.any():  # the camera has not rendered yet
+            return EventStatus.DidNothing()
+        prediction = self._predict(frame)
+        tip = self._tip_pose.Eval(context).translation()
+        near_tip = np.hypot(*(self._bar_xy - tip[:2]).T) < self._occlusion_radius
+        if prediction.box_px is None:
+            bar, box = previous.bar, previous.box
+        else:
+            reading, covered = read_progress_bar(
+                prediction.completion_full, prediction.drill_full, self._samples_px
+            )
+            bar = update_bar(previous.bar, reading, covered | near_tip)
+            box = np.asarray(prediction.box_px, dtype=float)
+        state.get_mutable_abstract_state(self._seen).set_value(
+            _Seen(bar, box, prediction.completion_full, prediction.drill_full, frame)
+        )
+        return EventStatus.Succeeded()

@@ -1,0 +1,398 @@
+"""Image network: shapes, size, RoIAlign, training smoke run, checkpoints, metrics.
+
+The dataset is synthetic and self-contained (drawn with cv2 into tmp_path, following the
+issue-4 dataset contract): a shell-coloured disc, a groove around the circle that darkens
+with completion, and a grey drill with its shaft at the current angle.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from craniodrill.perception.annotation import (
+    CLASS_COLOURS,
+    MAP_SIZE,
+    AnnotationConfig,
+    crop_box,
+    mask_from_completion,
+    read_index,
+)
+from craniodrill.perception.image_metrics import evaluate
+from craniodrill.perception.image_net import (
+    ImageCompletionNet,
+    ImageNetConfig,
+    Inference,
+    assemble_prediction,
+    downscale,
+    fuse_for_inference,
+    measure_fps,
+    parameter_bytes,
+    predict,
+    roi_align,
+    snap_box_px,
+)
+from craniodrill.perception.image_training import (
+    FrameCache,
+    ImageTrainingConfig,
+    dataset_hash,
+    load_image_net,
+    make_sample,
+    random_affine,
+    save_checkpoint,
+    train_image_net,
+)
+
+
+def synthetic_frame(
+    rng: np.random.Generator,
+    size: tuple[int, int],
+    centre: tuple[float, float],
+    radius: float,
+    half_width: float,
+    laps: float,
+    start_angle: float,
+    shaft_angle: float,
+    shell_rgb: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One (RGB image, RGB mask) pair: the drill has gone ``laps`` times round the circle."""
+    width, height = size
+    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height))
+    dx, dy = cols - centre[0], rows - centre[1]
+    rho, phi = np.hypot(dx, dy), np.arctan2(dy, dx)
+    lap_position = np.mod(phi - start_angle, 2 * math.pi) / (2 * math.pi)
+    passes = np.maximum(laps - lap_position, 0.0)  # how often the drill passed angle phi
+    depth_rate = 0.45 * (1.0 + 0.3 * np.sin(2 * phi + 3 * start_angle))  # shell thickness varies
+    across = np.clip((half_width - np.abs(rho - radius)) / (0.4 * half_width), 0.0, 1.0)
+    completion = np.clip(passes * depth_rate, 0.0, 1.0) * across
+    tip_angle = start_angle + 2 * math.pi * laps
+    tip = np.array(centre) + radius * np.array([math.cos(tip_angle), math.sin(tip_angle)])
+    to_tip = np.stack([cols - tip[0], rows - tip[1]], -1)
+    axis = np.array([math.cos(shaft_angle), math.sin(shaft_angle)])
+    along = to_tip @ axis
+    beside = np.abs(to_tip @ np.array([-axis[1], axis[0]]))
+    drill = (np.hypot(*np.moveaxis(to_tip, -1, 0)) < 0.9 * half_width) | (
+        (along > 0) & (beside < 0.5 * half_width)
+    )
+    membrane = np.array([190.0, 120.0, 120.0])
+    image = shell_rgb * (1 - 0.7 * completion[..., None]) + membrane * 0.7 * completion[..., None]
+    image *= (1.0 - 0.25 * (rho / rho.max()) ** 2)[..., None]  # vignetting
+    image[rho > 1.5 * radius] = (40, 45, 50)  # the clamp around the specimen
+    shine = 150 + 60 * np.cos(beside / (0.5 * half_width) * math.pi / 2)
+    image[drill] = np.stack([shine, shine, shine * 1.05], -1)[drill]
+    image += rng.normal(0.0, 5.0, image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8), mask_from_completion(completion, drill)
+
+
+def split_of(trial: int, trials: int) -> str:
+    """80/10/10 by trial (the last two trials of a set under ten are val and test)."""
+    if trials < 10:
+        return {trials - 1: "test", trials - 2: "val"}.get(trial, "train")
+    return {8: "val", 9: "test"}.get(trial % 10, "train")
+
+
+def make_dataset(
+    directory: Path,
+    trials: int = 5,
+    frames_per_trial: int = 4,
+    size: tuple[int, int] = (160, 120),
+    seed: int = 0,
+) -> Path:
+    """A dataset folder following the issue-4 contract (index.json + frames/ + masks/)."""
+    rng = np.random.default_rng(seed)
+    (directory / "frames").mkdir(parents=True, exist_ok=True)
+    (directory / "masks").mkdir(exist_ok=True)
+    width, height = size
+    frames = []
+    for trial in range(trials):
+        split = split_of(trial, trials)
+        centre = (width / 2 + rng.uniform(-0.05, 0.05) * width, height / 2 + rng.uniform(-4, 4))
+        radius = 0.4 * height * rng.uniform(0.9, 1.05)
+        half_width = 0.05 * height
+        start, shaft = rng.uniform(-math.pi, math.pi, 2)
+        shell = rng.uniform([190, 170, 130], [235, 215, 180])
+        for number in range(frames_per_trial):
+            laps = 2.5 * number / max(frames_per_trial - 1, 1)
+            image, mask = synthetic_frame(
+                rng, size, centre, radius, half_width, laps, start, shaft, shell
+            )
+            name = f"t{trial:04d}_f{number:04d}.png"
+            cv2.imwrite(str(directory / "frames" / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(directory / "masks" / name), cv2.cvtColor(mask, cv2.COLOR_RGB2BGR))
+            frames.append(
+                {
+                    "image": f"frames/{name}",
+                    "mask": f"masks/{name}",
+                    "trial": trial,
+                    "split": split,
+                    "seed": 1000 + trial,
+                    "time_s": 16.0 * laps,
+                    "circle_px": [centre[0], centre[1], radius],
+                    "ring_half_width_px": half_width,
+                }
+            )
+    index = {
+        "kind": "egg",
+        "image_size": [width, height],
+        "colour_table": {k: list(v) for k, v in CLASS_COLOURS.items()},
+        "frames": frames,
+    }
+    (directory / "index.json").write_text(json.dumps(index, indent=1))
+    return directory
+
+
+SMALL = ImageNetConfig(input_width=80, input_height=60, map_size=64)  # fast tests
+NO_AUGMENTATION = ImageTrainingConfig(
+    flip_probability=0.0,
+    rotation_deg=0.0,
+    crop_min_fraction=1.0,
+    brightness=0.0,
+    contrast=0.0,
+    box_jitter=0.0,
+    threads=1,  # a test need not race other processes for the two cores
+    workers=0,
+    fps_threads=1,
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Tests need no speed; two threads racing other processes for two cores can be 10×
+    slower than one."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("image_dataset"))
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("checkpoint") / "image_net.pt"
+    metadata = train_image_net(
+        dataset,
+        out,
+        steps=30,
+        seed=3,
+        batch_size=4,
+        net_config=SMALL,
+        train_config=NO_AUGMENTATION,
+        progress=False,
+    )
+    return out, metadata
+
+
+def test_network_output_shapes_for_the_default_and_a_small_input():
+    assert ImageNetConfig().map_size == MAP_SIZE == 128
+    for config, frame in ((ImageNetConfig(), (480, 640)), (SMALL, (120, 160))):
+        model = ImageCompletionNet(config).eval()
+        small = torch.zeros(2, 3, config.input_height, config.input_width, dtype=torch.uint8)
+        size = config.map_size
+        crops = torch.zeros(2, 3, size, size, dtype=torch.uint8)
+        boxes = torch.tensor([[0.1, 0.2, 0.7, 0.9], [0.0, 0.0, 1.0, 1.0]])
+        with torch.inference_mode():
+            out = model(small, crops, boxes)
+        assert out["box"].shape == (2, 4)
+        assert out["objectness"].shape == (2,)
+        assert out["map"].shape == (2, 2, size, size)
+        cells = (-(-config.input_height // 8), -(-config.input_width // 8))
+        assert out["dense"].shape == (2, 2, *cells)
+        assert torch.all(out["box"][:, 2:] >= out["box"][:, :2])  # x2 ≥ x1, y2 ≥ y1
+        prediction = predict(model, np.zeros((*frame, 3), np.uint8))
+        assert prediction.completion_full.shape == frame
+        assert prediction.drill_full.shape == frame and prediction.drill_full.dtype == bool
+
+
+def test_default_network_weighs_under_10_mb(tmp_path):
+    model = ImageCompletionNet()
+    assert parameter_bytes(model) <= 10e6
+    save_checkpoint(model, tmp_path / "net.pt", {"format": "craniodrill.image_net/1"})
+    assert (tmp_path / "net.pt").stat().st_size <= 10e6
+    torch.save({"state_dict": {}}, str(tmp_path / "other.pt"))
+    with pytest.raises(ValueError, match="other.pt"):
+        load_image_net(tmp_path / "other.pt")
+
+
+def test_roi_align_samples_like_crop_box():
+    features = torch.rand(1, 3, 30, 40)
+    box_px = (5.0, 4.0, 31.0, 22.0)
+    box_norm = torch.tensor([[5.0 / 40, 4.0 / 30, 31.0 / 40, 22.0 / 30]])
+    pooled = roi_align(features, box_norm, 16)[0].permute(1, 2, 0).numpy()
+    expected = crop_box(features[0].permute(1, 2, 0).numpy(), box_px, 16)
+    np.testing.assert_allclose(pooled, expected, atol=2e-2)  # cv2 uses 1/32-px coordinates
+
+
+def test_conv_bn_folding_keeps_the_outputs():
+    torch.manual_seed(0)
+    model = ImageCompletionNet(SMALL)
+    model.train()
+    with torch.no_grad():  # give the BatchNorms non-trivial running statistics
+        for _ in range(3):
+            model(
+                torch.randint(0, 255, (4, 3, 60, 80), dtype=torch.uint8),
+                torch.randint(0, 255, (4, 3, SMALL.map_size, SMALL.map_size), dtype=torch.uint8),
+                torch.tensor([[0.1, 0.2, 0.7, 0.9]] * 4),
+            )
+    model.eval()
+    fused = fuse_for_inference(model)
+    frame = np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    a, b = predict(model, frame), predict(fused, frame)
+    assert a.score == pytest.approx(b.score, abs=1e-5)
+    np.testing.assert_allclose(a.completion_full, b.completion_full, atol=1e-4)
+
+
+def test_prediction_below_the_score_threshold_reports_nothing():
+    maps = np.full((MAP_SIZE, MAP_SIZE, 2), 0.8, np.float32)
+    box = np.array([10.0, 20.0, 74.0, 84.0])
+    none = assemble_prediction(Inference(box, 0.3, maps, box), (160, 120), score_threshold=0.5)
+    assert none.box_px is None and not none.completion_full.any() and not none.drill_full.any()
+    some = assemble_prediction(Inference(box, 0.7, maps, box), (160, 120), score_threshold=0.5)
+    np.testing.assert_allclose(some.completion_full[20:84, 10:74], 0.8, rtol=1e-6)
+    assert some.completion_full.sum() == pytest.approx(0.8 * 64 * 64, rel=1e-5)
+    assert some.drill_full.sum() == 64 * 64
+
+
+def test_augmentation_moves_image_and_labels_together(dataset):
+    cache = FrameCache(dataset, "train")
+    image_is_mask = ImageTrainingConfig(brightness=0.0, contrast=0.0, box_jitter=0.1)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for i in range(len(cache)):
+        label = cache.labels[i]
+        if not (label == 255).any() or not ((label > 0) & (label < 255)).any():
+            continue
+        # An image that is the drill mask in red: after any augmentation, red = drill.
+        red = np.zeros((*label.shape, 3), np.uint8)
+        red[label == 255] = (255, 0, 0)
+        sample = make_sample(red, label, rng, SMALL, AnnotationConfig(), image_is_mask)
+        assert sample["has_box"] == 1.0
+        # Bilinear image vs nearest labels: only edge pixels may differ.
+        drill_target = sample["target"][1] > 0.5
+        red_in_crop = sample["crop"][0] > 127
+        if (drill_target | red_in_crop).sum() >= 20:  # a few edge pixels may all differ
+            overlap = (drill_target & red_in_crop).sum() / (drill_target | red_in_crop).sum()
+            assert overlap > 0.9
+            checked += 1
+        cells = sample["dense"].shape[1:][::-1]
+        red_cells = cv2.resize(sample["small"][0] / 255.0, cells, interpolation=cv2.INTER_AREA)
+        assert np.abs(red_cells - sample["dense"][1]).max() < 0.15
+    assert checked >= 2
+    identity = random_affine(np.random.default_rng(0), (160, 120), NO_AUGMENTATION)
+    np.testing.assert_allclose(identity, [[1, 0, 0], [0, 1, 0]], atol=1e-12)
+
+
+def test_frame_without_a_drilled_pixel_only_teaches_objectness_zero(dataset):
+    cache = FrameCache(dataset, "train")
+    first = [i for i, f in enumerate(cache.frames) if f["time_s"] == 0.0][0]
+    sample = make_sample(
+        cache.images[first], cache.labels[first], None, SMALL, AnnotationConfig(), NO_AUGMENTATION
+    )
+    assert sample["has_box"] == 0.0 and not sample["target"].any()
+
+
+def test_training_smoke_run_lowers_the_loss(trained):
+    _, metadata = trained
+    totals = [entry["total"] for entry in metadata["history"]]
+    assert len(totals) == 30
+    assert np.mean(totals[-5:]) < 0.7 * np.mean(totals[:5])
+    for key in (
+        "input_size",
+        "normalisation",
+        "dataset_hash",
+        "val_metrics",
+        "arguments",
+        "command_line",
+        "torch_version",
+        "wall_time_s",
+    ):
+        assert key in metadata
+    assert metadata["val_metrics"]["n_frames"] == 4
+    assert set(metadata["val_metrics"]["mape"]) == {"original"}
+
+
+def test_training_is_reproducible_with_a_worker_process(dataset, tmp_path):
+    config = ImageTrainingConfig(workers=1, threads=1, fps_threads=1)
+    runs = [
+        train_image_net(
+            dataset,
+            tmp_path / f"run{i}.pt",
+            steps=4,
+            seed=7,
+            batch_size=4,
+            net_config=SMALL,
+            train_config=config,
+            evaluate_val=False,
+            progress=False,
+        )["history"]
+        for i in range(2)
+    ]
+    assert [h["total"] for h in runs[0]] == [h["total"] for h in runs[1]]
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(trained, dataset):
+    path, metadata = trained
+    model = load_image_net(path)
+    again = load_image_net(path)
+    assert model.metadata["dataset_hash"] == dataset_hash(dataset) == metadata["dataset_hash"]
+    np.testing.assert_allclose(
+        model.mean.flatten().numpy(), metadata["normalisation"]["mean"], rtol=1e-6
+    )
+    frame = cv2.cvtColor(cv2.imread(str(dataset / "frames/t0000_f0002.png")), cv2.COLOR_BGR2RGB)
+    a, b = predict(model, frame), predict(again, frame)
+    assert a.score == b.score
+    np.testing.assert_array_equal(a.completion_full, b.completion_full)
+    fused = load_image_net(path, fuse=True)
+    assert predict(fused, frame).score == pytest.approx(a.score, abs=1e-5)
+
+
+def test_evaluate_reports_mape_per_blur_map_and_fps(trained, dataset):
+    model = load_image_net(trained[0])
+    result = evaluate(
+        model, dataset, "test", blur_kernels=(0, 3, 5, 7), fps_repeats=5, fps_threads=1
+    )
+    assert set(result["mape"]) == {"original", "k3", "k5", "k7"}
+    for value in result["mape"].values():
+        assert 0.0 <= value <= 100.0
+    assert 0.0 <= result["map"] <= 100.0
+    assert result["fps"] > 0 and result["n_frames"] == 4
+    assert len(read_index(dataset)["frames"]) == 20
+
+
+def test_fps_measurement_restores_the_thread_count():
+    before = torch.get_num_threads()
+    timing = measure_fps(
+        ImageCompletionNet(SMALL).eval(),
+        [np.zeros((120, 160, 3), np.uint8)],
+        threads=1,
+        repeats=3,
+        warmup=1,
+    )
+    assert timing["fps"] > 0 and torch.get_num_threads() == before
+
+
+def test_box_snaps_to_whole_pixels_inside_the_frame():
+    np.testing.assert_array_equal(
+        snap_box_px(np.array([10.2, 5.9, 99.1, 60.0]), 160, 120), [10, 5, 100, 60]
+    )
+    np.testing.assert_array_equal(
+        snap_box_px(np.array([-5.0, -1.0, 170.0, 130.0]), 160, 120), [0, 0, 160, 120]
+    )
+    np.testing.assert_array_equal(
+        snap_box_px(np.array([159.6, 50.0, 159.8, 50.0]), 160, 120), [158, 49, 160, 51]
+    )
+
+
+def test_downscale_is_an_area_average():
+    rng = np.random.default_rng(2)
+    for height, width in ((480, 640), (720, 960), (1080, 1920), (120, 160)):
+        frame = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+        area = cv2.resize(frame, (160, 120), interpolation=cv2.INTER_AREA).astype(int)
+        assert np.abs(downscale(frame, ImageNetConfig()).astype(int) - area).max() <= 1
