@@ -70,14 +70,22 @@ _CHUNK = 1024
 _SPEED_TIME_CONSTANT = 1.0  # s
 
 
-def quantize(value: np.ndarray, bits: int, full_scale: float, clip: bool = True) -> np.ndarray:
-    """The ADC: round to steps of 2 full_scale / 2^bits (N); clip to the signed range
-    [-full_scale, full_scale - step] when ``clip``."""
+def adc_code_value(value: float, bits: int, full_scale: float, clip: bool = True) -> float:
+    """The ADC on one value: round to a step of 2 full_scale / 2^bits (N); clip to the
+    signed range [-full_scale, full_scale - step] when ``clip``."""
     step = 2.0 * full_scale / 2**bits
-    codes = np.round(np.asarray(value, dtype=float) / step)
+    code = round(value / step)  # half to even, as np.round
     if clip:
-        codes = np.clip(codes, -(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
-    return codes * step
+        code = min(max(code, -(2 ** (bits - 1))), 2 ** (bits - 1) - 1)
+    return code * step
+
+
+def quantize(value: np.ndarray, bits: int, full_scale: float, clip: bool = True) -> np.ndarray:
+    """``adc_code_value`` on every element of ``value`` (N)."""
+    values = np.asarray(value, dtype=float)
+    return np.array(
+        [adc_code_value(v, bits, full_scale, clip) for v in values.ravel().tolist()]
+    ).reshape(values.shape)
 
 
 class ForceSensorModel:
@@ -97,12 +105,20 @@ class ForceSensorModel:
         self.vibration_axis_weights = weights / np.sqrt(np.mean(weights**2))
         self.initial_bias = config.bias_initial_std * rng.standard_normal(3)
         self.initial_angle = float(rng.uniform(0.0, 2.0 * np.pi))
-        self._orders = np.arange(1, harmonics + 1, dtype=float)[:, None]
-        self._relative = np.asarray(config.vibration_harmonics, dtype=float)[:, None]
         self._bias_decay = math.exp(-self.period / config.bias_drift_time_constant)
         self._speed_decay = math.exp(-self.period / _SPEED_TIME_CONSTANT)
         self._chunk_index = -1
         self._chunk = np.zeros((_CHUNK, _NORMALS_PER_SAMPLE))
+        # Per-sample constants of the recursion, computed once (sample() runs at 128 Hz).
+        self._bias_innovation = config.bias_drift_std * math.sqrt(1.0 - self._bias_decay**2)
+        self._speed_innovation = math.sqrt(1.0 - self._speed_decay**2)
+        self._spindle_hz = config.spindle_rpm / 60.0
+        self._gain_rows = self.gain_matrix.tolist()
+        self._axis_weights = self.vibration_axis_weights.tolist()
+        self._harmonics = [
+            (order + 1.0, float(relative), self.vibration_phases[order].tolist())
+            for order, relative in enumerate(config.vibration_harmonics)
+        ]
 
     def initial_state(self) -> np.ndarray:
         state = np.zeros(STATE_SIZE)
@@ -121,39 +137,42 @@ class ForceSensorModel:
 
     def sample(self, force_true: np.ndarray, state: np.ndarray) -> np.ndarray:
         """One sample: the new state (its ``FORCE`` part is the measured force, N)."""
+        # Plain floats, not numpy: on 3-vectors each numpy call costs more than the math,
+        # and this runs at 128 Hz. The operations are those of the module docstring.
         config = self.config
-        force_true = np.asarray(force_true, dtype=float)
-        index = int(round(state[SAMPLE_INDEX]))
-        normal = self.normals(index)
-        new_state = np.array(state, dtype=float)
-        new_state[BIAS] = (
-            self._bias_decay * state[BIAS]
-            + config.bias_drift_std * math.sqrt(1.0 - self._bias_decay**2) * normal[3:6]
+        force = [float(v) for v in force_true]
+        x = state.tolist()
+        index = int(round(x[SAMPLE_INDEX]))
+        normal = self.normals(index).tolist()
+        bias = [
+            self._bias_decay * x[BIAS.start + axis] + self._bias_innovation * normal[3 + axis]
+            for axis in range(3)
+        ]
+        deviation = self._speed_decay * x[SPEED_DEVIATION] + config.spindle_speed_jitter * (
+            self._speed_innovation * normal[6]
         )
-        deviation = self._speed_decay * state[SPEED_DEVIATION] + config.spindle_speed_jitter * (
-            math.sqrt(1.0 - self._speed_decay**2) * normal[6]
+        spindle_hz = self._spindle_hz * (1.0 + deviation)
+        angle = (x[SPINDLE_ANGLE] + 2.0 * math.pi * spindle_hz * self.period) % (2.0 * math.pi)
+        amplitude = config.vibration_amplitude + config.vibration_contact_gain * math.sqrt(
+            sum(f * f for f in force)
         )
-        new_state[SPEED_DEVIATION] = deviation
-        spindle_hz = config.spindle_rpm / 60.0 * (1.0 + deviation)
-        angle = (state[SPINDLE_ANGLE] + 2.0 * np.pi * spindle_hz * self.period) % (2.0 * np.pi)
-        new_state[SPINDLE_ANGLE] = angle
-        amplitude = config.vibration_amplitude + config.vibration_contact_gain * float(
-            np.linalg.norm(force_true)
-        )
-        vibration = (
-            amplitude
-            * self.vibration_axis_weights
-            * np.sum(self._relative * np.sin(self._orders * angle + self.vibration_phases), 0)
-        )
-        measured = (
-            self.gain_matrix @ force_true
-            + new_state[BIAS]
-            + config.noise_std * normal[0:3]
-            + vibration
-        )
-        new_state[FORCE] = quantize(measured, config.adc_bits, config.full_scale, config.clip)
-        new_state[SAMPLE_INDEX] = index + 1
-        return new_state
+        measured = []
+        for axis in range(3):
+            vibration = 0.0
+            for order, relative, phases in self._harmonics:
+                vibration += relative * math.sin(order * angle + phases[axis])
+            gain_row = self._gain_rows[axis]
+            measured.append(
+                (gain_row[0] * force[0] + gain_row[1] * force[1] + gain_row[2] * force[2])
+                + bias[axis]
+                + config.noise_std * normal[axis]
+                + amplitude * self._axis_weights[axis] * vibration
+            )
+        sampled = [
+            adc_code_value(value, config.adc_bits, config.full_scale, config.clip)
+            for value in measured
+        ]
+        return np.array([*sampled, *bias, angle, deviation, index + 1])
 
 
 class ForceSensor(LeafSystem):

@@ -54,7 +54,7 @@ class SupervisorConfig:
 def stop_criterion_met(c: np.ndarray, stop_fraction: float, stop_level: float) -> bool:
     """The paper's stop criterion: at least ``stop_fraction`` of the points reach
     ``stop_level``."""
-    return bool(np.mean(np.asarray(c) >= stop_level) >= stop_fraction)
+    return completion_progress(c, stop_level) >= stop_fraction
 
 
 def completion_progress(c: np.ndarray, stop_level: float) -> float:
@@ -212,21 +212,19 @@ class Supervisor(LeafSystem):
             return "stale_arm"
         if header[4] > config.ik_failures_allowed:
             return "ik_failure"
-        if stop_criterion_met(c, self._stop_fraction, self._stop_level):
+        if header[2] >= self._stop_fraction:  # header[2]: this step's completion_progress
             return "completed"
         return "none"
 
     def _calc_q_cmd(self, context, output) -> None:
-        x = context.get_discrete_state_vector().value()
-        header, q_stop, q_goal, *_ = self._split(x)
-        mode = int(header[0])
-        if mode == DRILLING:
+        # Runs at every plant step: the drilling case (a pass-through) reads one number.
+        state = context.get_discrete_state(self._state)
+        if state.GetAtIndex(0) == DRILLING:
             output.SetFromVector(self._q_cmd_ik.Eval(context))
-        else:
-            elapsed = context.get_time() - header[3]
-            output.SetFromVector(
-                retract_command(q_stop, q_goal, elapsed, self._retract_duration())
-            )
+            return
+        header, q_stop, q_goal, *_ = self._split(state.value())
+        elapsed = context.get_time() - header[3]
+        output.SetFromVector(retract_command(q_stop, q_goal, elapsed, self._retract_duration()))
 
     def _calc_status(self, context, output) -> None:
         header = context.get_discrete_state_vector().value()[:4]
