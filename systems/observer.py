@@ -20,7 +20,7 @@ import dataclasses as dc
 import math
 
 import numpy as np
-from pydrake.systems.framework import Context, DiscreteValues, LeafSystem
+from pydrake.systems.framework import Context, DiscreteValues, EventStatus, LeafSystem
 
 
 @dc.dataclass
@@ -73,7 +73,9 @@ class Observer(LeafSystem):
     - ``intervened`` (1, 0 or 1): latched 1 once the person has stopped the trial.
     - ``intervention_time`` (1, s): when it stopped the trial; NaN before.
 
-    A periodic discrete update at ``rate_hz`` applies ``observer_step``.
+    A periodic discrete update at ``rate_hz`` applies ``observer_step``; when that could
+    change nothing (latched, or no damage seen yet nor now) it returns early and leaves the
+    state as it was (Drake starts the update from the current values).
     """
 
     def __init__(self, config: ObserverConfig):
@@ -98,12 +100,17 @@ class Observer(LeafSystem):
     def _value(self, context: Context, index: int) -> float:
         return float(context.get_discrete_state(self._state_index).value()[index])
 
-    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
-        depth = float(self._depth.Eval(context)[0])
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> EventStatus:
         old = context.get_discrete_state(self._state_index).value()
+        if old[INTERVENED] >= 0.5:
+            return EventStatus.DidNothing()  # latched: observer_step would return old
+        depth = float(self._depth.Eval(context)[0])
+        if math.isnan(old[SEEN_TIME]) and depth < self._config.significant_damage_depth:
+            return EventStatus.DidNothing()  # nothing seen yet, nor now: no change
         discrete_state.set_value(
             self._state_index, observer_step(old, depth, context.get_time(), self._config)
         )
+        return EventStatus.Succeeded()
 
     def intervened(self, context: Context) -> bool:
         """Whether the person has stopped the trial (this system's context)."""

@@ -32,7 +32,9 @@ def observe_progress(
     previous: np.ndarray, seen: np.ndarray, hidden: np.ndarray
 ) -> np.ndarray:
     """The progress bar after one frame: hidden points hold, the rest never decrease."""
-    return np.where(hidden, previous, np.maximum(previous, np.clip(seen, 0.0, 1.0)))
+    # np.clip(seen, 0, 1) (NaN stays NaN) without np.clip's per-call overhead.
+    clipped = np.minimum(np.maximum(seen, 0.0), 1.0)
+    return np.where(hidden, previous, np.maximum(previous, clipped))
 
 
 class OracleCompletion(LeafSystem):
@@ -61,8 +63,12 @@ class OracleCompletion(LeafSystem):
     ):
         super().__init__()
         n = len(points_xy)
-        self._indices = progress_bar_indices(n, m)
-        self._points_xy = np.asarray(points_xy)[self._indices]
+        progress_bar_indices(n, m)  # refuses an n that is not a multiple of m
+        # The same indices as a slice: sampling the truth with it copies nothing.
+        self._bar = slice(0, n, n // m)
+        bar_xy = np.asarray(points_xy, dtype=float)[self._bar]
+        self._bar_x = bar_xy[:, 0].copy()  # m
+        self._bar_y = bar_xy[:, 1].copy()  # m
         self._occlusion_radius = occlusion_radius
         self._truth = self.DeclareVectorInputPort("completion_true", n)
         self._tip_pose = self.DeclareAbstractInputPort(
@@ -73,9 +79,10 @@ class OracleCompletion(LeafSystem):
         self.DeclareStateOutputPort("c_image", self._state)
 
     def _update(self, context, discrete_state) -> None:
-        seen = self._truth.Eval(context)[self._indices]
-        tip_xy = self._tip_pose.Eval(context).translation()[:2]
-        hidden = occluded(self._points_xy, tip_xy, self._occlusion_radius)
+        seen = self._truth.Eval(context)[self._bar]
+        tip_x, tip_y, _ = self._tip_pose.Eval(context).translation().tolist()
+        # occluded(bar points, tip xy, radius) on the stored coordinates.
+        hidden = np.hypot(self._bar_x - tip_x, self._bar_y - tip_y) < self._occlusion_radius
         previous = context.get_discrete_state_vector().value()
         discrete_state.get_mutable_vector().SetFromVector(
             observe_progress(previous, seen, hidden)

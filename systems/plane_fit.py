@@ -44,6 +44,7 @@ meets uncut bone at full feed and the force limit stops the trial.
 Units: x, y, z and o_z in m (F_R); alpha, beta dimensionless slopes; gamma in m.
 """
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -69,23 +70,9 @@ def fit_plane(
     evenly spaced points) scaled by their spread, for conditioning; the coefficients are
     reported in F_R. None when fewer than 3 touched points or they are collinear.
     """
-    xy = np.asarray(xy, dtype=float)
-    z = np.asarray(z, dtype=float)
     touched = np.asarray(touched, dtype=bool)
-    if np.count_nonzero(touched) < 3:
-        return None
-    reference = np.mean(xy, axis=0) if center is None else np.asarray(center, dtype=float)
-    relative = xy[touched] - reference
-    scale = float(np.sqrt(np.mean(np.sum(relative**2, axis=1))))
-    if scale == 0.0:
-        return None
-    design = np.column_stack([relative / scale, np.ones(len(relative))])
-    solution, _, rank, _ = np.linalg.lstsq(design, z[touched], rcond=None)
-    if rank < 3:
-        return None
-    alpha, beta = solution[:2] / scale
-    gamma = solution[2] - alpha * reference[0] - beta * reference[1]
-    return float(alpha), float(beta), float(gamma)
+    points = _TouchedPoints(_Circle(xy, center), touched)
+    return points.fit(np.asarray(z, dtype=float)[touched])
 
 
 def touched_arc(phi: np.ndarray, touched: np.ndarray) -> float:
@@ -120,29 +107,13 @@ def plane_offsets(
     untouched point moves).
     Non-finite c_i count as untouched.
     """
-    xy = np.asarray(xy, dtype=float)
-    z = np.asarray(z, dtype=float)
-    touched = np.nan_to_num(np.asarray(c, dtype=float), nan=0.0) > 0.0
-    offsets = np.zeros(len(z))
-    if np.count_nonzero(touched) < max(int(min_points), 1):
-        return offsets, None
-    reference = np.mean(xy, axis=0) if center is None else np.asarray(center, dtype=float)
-    phi = np.arctan2(xy[:, 1] - reference[1], xy[:, 0] - reference[0])
-    if touched_arc(phi, touched) < min_arc:
-        return offsets, None
-    heights = z if surface_z is None else np.asarray(surface_z, dtype=float)
-    plane = fit_plane(xy, heights, touched, reference)
-    if plane is None:
-        return offsets, None
-    if residual_sigma(xy, heights, touched, plane) > max_residual:
-        return offsets, None
-    alpha, beta, gamma = plane
-    on_plane = alpha * xy[:, 0] + beta * xy[:, 1] + gamma
-    margin = margin_sigmas * prediction_spread(xy, heights, touched, plane, reference,
-                                               sigma_floor)
-    moving = ~touched & (angular_distance_to(phi, touched) <= reach)
-    offsets[moving] = np.minimum(0.0, (on_plane + margin - z)[moving])
-    return offsets, plane
+    rule = _OffsetRule(
+        _Circle(xy, center), min_points, min_arc, margin_sigmas, sigma_floor, reach,
+        max_residual,
+    )
+    touched = np.asarray(c, dtype=float) > 0.0  # NaN compares False: untouched
+    heights = None if surface_z is None else np.asarray(surface_z, dtype=float)
+    return rule.offsets(np.asarray(z, dtype=float), touched, heights)
 
 
 def angular_distance_to(phi: np.ndarray, touched: np.ndarray) -> np.ndarray:
@@ -158,9 +129,13 @@ def angular_distance_to(phi: np.ndarray, touched: np.ndarray) -> np.ndarray:
 def residual_sigma(xy: np.ndarray, z: np.ndarray, touched: np.ndarray, plane: Plane) -> float:
     """The fit's residual standard deviation over the touched points (n - 3 degrees of
     freedom), m."""
+    return _residual_sigma(z[touched], xy[touched, 0], xy[touched, 1], plane)
+
+
+def _residual_sigma(z: np.ndarray, x: np.ndarray, y: np.ndarray, plane: Plane) -> float:
     alpha, beta, gamma = plane
-    residual = z[touched] - (alpha * xy[touched, 0] + beta * xy[touched, 1] + gamma)
-    dof = max(int(np.count_nonzero(touched)) - 3, 1)
+    residual = z - (alpha * x + beta * y + gamma)
+    dof = max(z.size - 3, 1)
     return float(np.sqrt(np.sum(residual**2) / dof))
 
 
@@ -175,11 +150,154 @@ def prediction_spread(
     """(n,) m: the standard deviation of the plane's prediction of a new height at each
     point, ``sigma sqrt(1 + x_i^T (A^T A)^-1 x_i)`` (rule 4 of the module docstring)."""
     sigma = max(residual_sigma(xy, z, touched, plane), float(sigma_floor))
-    relative = xy - np.asarray(center, dtype=float)
-    design = np.column_stack([relative, np.ones(len(relative))])
+    design = _Circle(xy, center).design
+    return sigma * _relative_spread(design, touched)
+
+
+def _relative_spread(design: np.ndarray, touched: np.ndarray) -> np.ndarray:
+    """(n,): ``sqrt(1 + x_i^T (A^T A)^-1 x_i)``, the prediction spread per unit sigma, with
+    A the rows of ``design`` (n, 3) at the touched points."""
     normal_inverse = np.linalg.pinv(design[touched].T @ design[touched])
     leverage = np.einsum("ij,jk,ik->i", design, normal_inverse, design)
-    return sigma * np.sqrt(1.0 + np.maximum(leverage, 0.0))
+    return np.sqrt(1.0 + np.maximum(leverage, 0.0))
+
+
+class _Circle:
+    """The fixed geometry of the trajectory points: ``xy`` (n, 2) m and the fit's reference
+    point ``center`` (m; default the mean of ``xy``), with what is derived from them."""
+
+    def __init__(self, xy: np.ndarray, center: Sequence[float] | None):
+        self.xy = np.asarray(xy, dtype=float)
+        self.reference = (
+            np.mean(self.xy, axis=0) if center is None else np.asarray(center, dtype=float)
+        )
+        self.x = self.xy[:, 0].copy()  # m
+        self.y = self.xy[:, 1].copy()  # m
+        self.relative = self.xy - self.reference  # m
+        self.squared_distance = np.sum(self.relative**2, axis=1)  # to the reference, m^2
+        self.phi = np.arctan2(
+            self.xy[:, 1] - self.reference[1], self.xy[:, 0] - self.reference[0]
+        )  # about the reference, rad
+        self.design = np.column_stack([self.relative, np.ones(len(self.xy))])  # for rule 4
+
+
+class _TouchedPoints:
+    """What the rule derives from WHICH points are touched, not from their heights.
+
+    The touched set changes a few hundred times in a trial of thousands of updates, so
+    ``_OffsetRule`` keeps these for the last set seen: the fit's design matrix, the
+    touched arc, the prediction spread per unit sigma and the angular distances. Each
+    is computed on first use.
+    """
+
+    def __init__(self, circle: _Circle, touched: np.ndarray):
+        self.circle = circle
+        self.touched = touched
+        self.count = int(np.count_nonzero(touched))
+
+    @functools.cached_property
+    def arc(self) -> float:
+        """``touched_arc``, rad."""
+        return touched_arc(self.circle.phi, self.touched)
+
+    @functools.cached_property
+    def scaled_design(self) -> tuple[np.ndarray, float]:
+        """The least-squares design matrix (count, 3) on coordinates relative to the
+        reference scaled by their RMS distance, and that scale (m; 0 if degenerate)."""
+        relative = self.circle.relative[self.touched]
+        scale = float(np.sqrt(np.mean(self.circle.squared_distance[self.touched])))
+        if scale == 0.0:
+            return np.empty((0, 3)), scale
+        return np.column_stack([relative / scale, np.ones(len(relative))]), scale
+
+    @functools.cached_property
+    def xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """x and y (m) of the touched points."""
+        return self.circle.x[self.touched], self.circle.y[self.touched]
+
+    @functools.cached_property
+    def relative_spread(self) -> np.ndarray:
+        """(n,) ``_relative_spread`` of the touched set."""
+        return _relative_spread(self.circle.design, self.touched)
+
+    @functools.cached_property
+    def angular_distance(self) -> np.ndarray:
+        """(n,) rad, ``angular_distance_to`` the touched points."""
+        return angular_distance_to(self.circle.phi, self.touched)
+
+    def fit(self, touched_z: np.ndarray) -> Plane | None:
+        """``fit_plane`` through the heights ``touched_z`` (count,) m of the touched points."""
+        if self.count < 3:
+            return None
+        design, scale = self.scaled_design
+        if scale == 0.0:
+            return None
+        solution, _, rank, _ = np.linalg.lstsq(design, touched_z, rcond=None)
+        if rank < 3:
+            return None
+        alpha, beta = solution[:2] / scale
+        reference = self.circle.reference
+        gamma = solution[2] - alpha * reference[0] - beta * reference[1]
+        return float(alpha), float(beta), float(gamma)
+
+
+class _OffsetRule:
+    """``plane_offsets`` for fixed points and thresholds (its arguments), reused across
+    updates: it keeps the ``_TouchedPoints`` of the last touched set, a cache of a pure
+    function of the inputs (no state: the results are the same without it)."""
+
+    def __init__(
+        self,
+        circle: _Circle,
+        min_points: int,
+        min_arc: float,
+        margin_sigmas: float,
+        sigma_floor: float,
+        reach: float,
+        max_residual: float,
+    ):
+        self._circle = circle
+        self._min_points = max(int(min_points), 1)
+        self._min_arc = min_arc
+        self._margin_sigmas = margin_sigmas
+        self._sigma_floor = float(sigma_floor)
+        self._reach = reach
+        self._max_residual = max_residual
+        self._last_key: bytes | None = None
+        self._last_points: _TouchedPoints | None = None
+
+    def _touched_points(self, touched: np.ndarray) -> _TouchedPoints:
+        key = touched.tobytes()
+        if key != self._last_key:
+            self._last_key = key
+            self._last_points = _TouchedPoints(self._circle, touched.copy())
+        return self._last_points
+
+    def offsets(
+        self, z: np.ndarray, touched: np.ndarray, surface_z: np.ndarray | None = None
+    ) -> tuple[np.ndarray, Plane | None]:
+        """o_z (n,) m and the plane (or None) for the present heights ``z`` (n,) m, the
+        ``touched`` mask (n,) bool and the heights to fit through (default ``z``)."""
+        offsets = np.zeros(len(z))
+        points = self._touched_points(touched)
+        if points.count < self._min_points or points.arc < self._min_arc:
+            return offsets, None
+        heights = (z if surface_z is None else surface_z)[points.touched]
+        plane = points.fit(heights)
+        if plane is None:
+            return offsets, None
+        sigma = _residual_sigma(heights, *points.xy, plane)
+        if sigma > self._max_residual:
+            return offsets, None
+        alpha, beta, gamma = plane
+        on_plane = alpha * self._circle.x + beta * self._circle.y + gamma
+        # margin_sigmas * prediction_spread(...), from the sigma computed above.
+        margin = self._margin_sigmas * (
+            max(sigma, self._sigma_floor) * points.relative_spread
+        )
+        moving = ~points.touched & (points.angular_distance <= self._reach)
+        offsets[moving] = np.minimum(0.0, (on_plane + margin - z)[moving])
+        return offsets, plane
 
 
 class PlaneFit(LeafSystem):
@@ -246,6 +364,11 @@ class PlaneFit(LeafSystem):
             raise ValueError(f"plane_fit: fit_heights must be current or first_touch, "
                              f"got {fit_heights!r}")
         self._first_touch_fit = fit_heights == "first_touch"
+        self._rule = _OffsetRule(
+            _Circle(self._xy, self._center), self._min_points, self._min_arc,
+            self._margin_sigmas, self._sigma_floor, self._reach, self._max_residual,
+        )
+        self._zeros = np.zeros(n)
         self._c = self.DeclareVectorInputPort("c", n)
         self._z_points = self.DeclareVectorInputPort("z_points", n)
         self._first_touch = self.DeclareDiscreteState(np.full(n, np.nan))
@@ -255,9 +378,9 @@ class PlaneFit(LeafSystem):
 
     def _record_first_touch(self, context: Context, discrete_state) -> None:
         first = context.get_discrete_state(self._first_touch).value()
-        touched = np.nan_to_num(self._c.Eval(context), nan=0.0) > 0.0
+        touched = self._c.Eval(context) > 0.0  # NaN compares False: untouched
         new = touched & np.isnan(first)
-        if new.any():
+        if np.count_nonzero(new):  # a C call; ndarray.any goes through a Python wrapper
             first = first.copy()
             first[new] = self._z_points.Eval(context)[new]
             discrete_state.set_value(self._first_touch, first)
@@ -268,18 +391,13 @@ class PlaneFit(LeafSystem):
         seen = ~np.isnan(first)
         # Touched: seen touched at an update (sticky), or touched right now (its first
         # touch is recorded at the next update; until then its present height stands in).
-        c = np.where(seen, 1.0, np.nan_to_num(self._c.Eval(context), nan=0.0))
-        return plane_offsets(
-            self._xy, z, c, self._min_points, self._min_arc, self._center,
-            surface_z=np.where(seen, first, z) if self._first_touch_fit else z,
-            margin_sigmas=self._margin_sigmas,
-            sigma_floor=self._sigma_floor, reach=self._reach,
-            max_residual=self._max_residual,
-        )
+        touched = seen | (self._c.Eval(context) > 0.0)  # NaN compares False: untouched
+        surface_z = np.where(seen, first, z) if self._first_touch_fit else None
+        return self._rule.offsets(z, touched, surface_z)
 
     def _calc_offsets(self, context: Context, output: BasicVector) -> None:
         if not self._enabled:
-            output.SetFromVector(np.zeros(output.size()))
+            output.SetFromVector(self._zeros)
             return
         output.SetFromVector(self._fit(context)[0])
 

@@ -24,21 +24,28 @@ Fritsch-Carlson monotonicity condition and stays within the range of its two end
 
 Segments (eq. abcd). The paper solves a 4x4 system in global phi for each segment. Here
 each segment is the same cubic Hermite polynomial written in the local coordinate
-u = phi - phi_i (``hermite_coefficients``, evaluated by scipy's ``PPoly``): identical
-curve, but the global-phi Vandermonde matrix (entries up to pi^3, near-equal rows for
-short segments) is badly conditioned at n = 320 while the local form is not.
+u = phi - phi_i (``hermite_coefficients``): identical curve, but the global-phi
+Vandermonde matrix (entries up to pi^3, near-equal rows for short segments) is badly
+conditioned at n = 320 while the local form is not.
+
+Evaluation. The four coefficient rows (one value per segment each) are stored and
+evaluated directly: the segment by a binary search of the segment starts, then
+((d + c u) + b u^2) + a u^3 in that order. Order and half-open segments are those of
+scipy's ``PPoly``, which this replaces with the very same numbers: building two ``PPoly``
+objects at every 30 Hz refit cost more than the whole fit.
 
 Units: phi in rad, z in m, dz/dphi in m/rad, time in s, positions in m, velocities in
 m/s, all in F_R.
 """
 
+import bisect
+import functools
 import math
 from collections.abc import Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, Context, LeafSystem, State
-from scipy.interpolate import PPoly
 
 TWO_PI = 2.0 * math.pi
 
@@ -67,19 +74,7 @@ def constrained_slopes(phi: np.ndarray, z: np.ndarray) -> np.ndarray:
     phi = np.asarray(phi, dtype=float)
     z = np.asarray(z, dtype=float)
     _check_knots(phi, z)
-    phi_right = np.append(phi[1:], phi[0] + TWO_PI)
-    phi_left = np.insert(phi[:-1], 0, phi[-1] - TWO_PI)
-    dz_right = np.roll(z, -1) - z
-    dz_left = z - np.roll(z, 1)
-    secant_right = dz_right / (phi_right - phi)
-    secant_left = dz_left / (phi - phi_left)
-    # t_i > 0 tested by signs, not by the product, so tiny differences cannot underflow.
-    same_sign = np.sign(dz_right) * np.sign(dz_left) > 0
-    slopes = np.zeros_like(z)
-    # 2 / (1/s_r + 1/s_l) = 2 s_r s_l / (s_r + s_l); the sum is nonzero where same_sign.
-    product = secant_right[same_sign] * secant_left[same_sign]
-    slopes[same_sign] = 2.0 * product / (secant_right[same_sign] + secant_left[same_sign])
-    return slopes
+    return _KnotSpacing(phi).slopes_and_secants(z)[0]
 
 
 def _check_knots(phi: np.ndarray, z: np.ndarray) -> None:
@@ -87,10 +82,58 @@ def _check_knots(phi: np.ndarray, z: np.ndarray) -> None:
         raise ValueError(f"spline knots: phi {phi.shape} and z {z.shape} must be equal 1-D")
     if phi.size < 2:
         raise ValueError("spline knots: need at least 2 points")
-    if np.any(np.diff(phi) <= 0.0) or phi[-1] - phi[0] >= TWO_PI:
+    if (phi[1:] - phi[:-1] <= 0.0).any() or phi[-1] - phi[0] >= TWO_PI:
         raise ValueError("spline knots: phi must increase strictly within one turn")
-    if not np.all(np.isfinite(z)):
+    _check_heights(z)
+
+
+def _check_heights(z: np.ndarray) -> None:
+    # count_nonzero: a C call, where ndarray.all goes through a Python wrapper (refit path).
+    if np.count_nonzero(np.isfinite(z)) != z.size:
         raise ValueError("spline knots: z must be finite")
+
+
+class _KnotSpacing:
+    """What the fit needs from the knot angles alone, computed once per set of angles:
+    the Spline block refits on the same angles at every update.
+
+    ``phi`` (n,) rad, checked by the caller (``_check_knots``).
+    """
+
+    def __init__(self, phi: np.ndarray):
+        self.phi = _read_only(phi)
+        first, last = float(phi[0]), float(phi[-1])
+        self.start = first  # rad
+        # The closed curve's last segment, from phi_{n-1}, ends at phi_0 + 2*pi.
+        end = first + TWO_PI
+        self.period = end - first  # rad (2*pi up to rounding)
+        # phi_{i+1} - phi_i, wrap included, rad.
+        self.width = np.concatenate((phi[1:], [end])) - phi
+        self.width_squared = self.width**2  # rad^2
+        # phi_i - phi_{i-1}, with phi_{n-1} - 2*pi left of phi_0, rad.
+        self.left_width = phi - np.concatenate(([last - TWO_PI], phi[:-1]))
+
+    @functools.cached_property
+    def starts(self) -> list[float]:
+        """The segment starts phi_i as floats, for a scalar binary search, rad."""
+        return self.phi.tolist()
+
+    def slopes_and_secants(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The knot slopes (n,) m/rad and the secant slopes (z_{i+1} - z_i)/(phi_{i+1} -
+        phi_i) (n,) m/rad of the heights ``z`` (n,) m, both taken cyclically."""
+        z_closed = np.concatenate((z, z[:1]))
+        dz_right = z_closed[1:] - z_closed[:-1]  # z_{i+1} - z_i
+        dz_left = np.concatenate((dz_right[-1:], dz_right[:-1]))  # z_i - z_{i-1}
+        secant_right = dz_right / self.width
+        secant_left = dz_left / self.left_width
+        # t_i > 0 tested by signs, not by the product, so tiny differences cannot underflow.
+        same_sign = np.sign(dz_right) * np.sign(dz_left) > 0
+        slopes = np.zeros(len(z))
+        # 2 / (1/s_r + 1/s_l) = 2 s_r s_l / (s_r + s_l), written only where same_sign (the
+        # sum is nonzero there); elsewhere the slope stays 0.
+        np.divide(2.0 * (secant_right * secant_left), secant_right + secant_left,
+                  out=slopes, where=same_sign)
+        return slopes, secant_right
 
 
 def hermite_coefficients(x: np.ndarray, y: np.ndarray, slopes: np.ndarray) -> np.ndarray:
@@ -98,14 +141,25 @@ def hermite_coefficients(x: np.ndarray, y: np.ndarray, slopes: np.ndarray) -> np
     conditioned than the paper's 4x4 inverse in global phi): (4, n-1) coefficients of
     u^3, u^2, u, 1 of the cubic through (x_i, y_i), (x_i+1, y_i+1) with end slopes."""
     h = np.diff(x)
-    secant = np.diff(y) / h
-    left, right = slopes[:-1], slopes[1:]
-    return np.vstack([
-        (left + right - 2.0 * secant) / h**2,
+    return np.vstack(_hermite_rows(h, h**2, np.diff(y) / h, slopes[:-1], slopes[1:], y[:-1]))
+
+
+def _hermite_rows(
+    h: np.ndarray,
+    h_squared: np.ndarray,
+    secant: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    y_left: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The four rows of ``hermite_coefficients`` from the segment widths ``h`` (and their
+    squares), secant slopes, end slopes and left heights, one per segment."""
+    return (
+        (left + right - 2.0 * secant) / h_squared,
         (3.0 * secant - 2.0 * left - right) / h,
         left,
-        y[:-1],
-    ])
+        y_left,
+    )
 
 
 class ConstrainedPeriodicSpline:
@@ -117,25 +171,68 @@ class ConstrainedPeriodicSpline:
     def __init__(self, phi: np.ndarray, z: np.ndarray):
         phi = np.asarray(phi, dtype=float)
         z = np.asarray(z, dtype=float)
-        slopes = constrained_slopes(phi, z)
-        # Close the curve: the segment from phi_{n-1} to phi_0 + 2*pi ends at knot 0.
-        breaks = np.append(phi, phi[0] + TWO_PI)
-        self._curve = PPoly(
-            hermite_coefficients(breaks, np.append(z, z[0]), np.append(slopes, slopes[0])),
-            breaks, extrapolate="periodic",
+        _check_knots(phi, z)
+        self._fit(_KnotSpacing(phi), z)
+
+    @classmethod
+    def _on_knots(cls, knots: _KnotSpacing, z: np.ndarray) -> "ConstrainedPeriodicSpline":
+        """The spline on angles already checked and spaced (``knots``) through the finite
+        heights ``z`` (n,) m: the refit path, which checks the angles only once."""
+        spline = cls.__new__(cls)
+        spline._fit(knots, z)
+        return spline
+
+    def _fit(self, knots: _KnotSpacing, z: np.ndarray) -> None:
+        slopes, secant = knots.slopes_and_secants(z)
+        slopes_right = np.concatenate((slopes[1:], slopes[:1]))  # the wrap ends at knot 0
+        self._knots = knots
+        # The u^3, u^2, u, 1 coefficients (n,) each, one per segment: the rows of
+        # ``hermite_coefficients``, kept apart so that evaluation indexes each directly.
+        self._a, self._b, self._c, self._d = _hermite_rows(
+            knots.width, knots.width_squared, secant, slopes, slopes_right, z
         )
-        self._slope_curve = self._curve.derivative()
-        self.knots_phi = _read_only(phi)
+        self.knots_phi = knots.phi
         self.knots_z = _read_only(z)
-        self.knot_slopes = _read_only(slopes)
+        slopes.flags.writeable = False
+        self.knot_slopes = slopes
 
     def __call__(self, phi: float | np.ndarray) -> float | np.ndarray:
         """s(phi), m."""
-        return _scalar_or_array(self._curve(phi))
+        segment, u = self._locate(phi)
+        u_squared = u * u
+        value = ((self._d[segment] + self._c[segment] * u) + self._b[segment] * u_squared
+                 + self._a[segment] * (u_squared * u))
+        return _scalar_or_array(value)
 
     def derivative(self, phi: float | np.ndarray) -> float | np.ndarray:
         """ds/dphi, m/rad."""
-        return _scalar_or_array(self._slope_curve(phi))
+        segment, u = self._locate(phi)
+        slope = (self._c[segment] + (2.0 * self._b[segment]) * u
+                 + (3.0 * self._a[segment]) * (u * u))
+        return _scalar_or_array(slope)
+
+    def _locate(self, phi: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The segment index holding each phi (wrapped into the first turn), and the local
+        coordinate u (rad) there."""
+        knots = self._knots
+        wrapped = knots.start + (np.asarray(phi, dtype=float) - knots.start) % knots.period
+        # Searching the segment starts only: segments are half-open [phi_i, phi_i+1) and
+        # the last one closed (an angle wrapped onto its end stays in it), as in PPoly.
+        segment = knots.phi.searchsorted(wrapped, side="right") - 1
+        return segment, wrapped - knots.phi[segment]
+
+    def value_and_slope(self, phi: float) -> tuple[float, float]:
+        """(s(phi) m, ds/dphi m/rad) at one angle (rad), in plain floats: the same numbers
+        as ``__call__`` and ``derivative`` without their array overhead."""
+        knots = self._knots
+        wrapped = knots.start + (float(phi) - knots.start) % knots.period
+        segment = bisect.bisect_right(knots.starts, wrapped) - 1  # as in _locate
+        u = wrapped - knots.starts[segment]
+        a, b = float(self._a[segment]), float(self._b[segment])
+        c, d = float(self._c[segment]), float(self._d[segment])
+        u_squared = u * u
+        value = ((d + c * u) + b * u_squared) + a * (u_squared * u)
+        return value, (c + (2.0 * b) * u) + (3.0 * a) * u_squared
 
     def __deepcopy__(self, memo: dict) -> "ConstrainedPeriodicSpline":
         return self  # immutable
@@ -199,34 +296,49 @@ class TipTrajectory:
     def positions(self, times: np.ndarray) -> np.ndarray:
         """Tip positions (k, 3), m, at the times (k,), s."""
         phi = np.atleast_1d(self.phase(times))
-        x0, y0 = self.center
-        return np.column_stack(
-            [
-                x0 + self.radius * np.cos(phi),
-                y0 + self.radius * np.sin(phi),
-                np.atleast_1d(self.spline(phi)),
-            ]
-        )
+        positions = np.empty((phi.size, 3))
+        positions[:, 0] = self.center[0] + self.radius * np.cos(phi)
+        positions[:, 1] = self.center[1] + self.radius * np.sin(phi)
+        positions[:, 2] = self.spline(phi)
+        return positions
 
     def velocities(self, times: np.ndarray) -> np.ndarray:
         """Tip velocities (k, 3), m/s, at the times (k,), s."""
         phi = np.atleast_1d(self.phase(times))
         omega = self.angular_velocity
-        return omega * np.column_stack(
-            [
-                -self.radius * np.sin(phi),
-                self.radius * np.cos(phi),
-                np.atleast_1d(self.spline.derivative(phi)),
-            ]
-        )
+        velocities = np.empty((phi.size, 3))
+        velocities[:, 0] = omega * (-self.radius * np.sin(phi))
+        velocities[:, 1] = omega * (self.radius * np.cos(phi))
+        velocities[:, 2] = omega * self.spline.derivative(phi)
+        return velocities
 
     def position(self, t: float) -> np.ndarray:
         """Tip position (3,), m, at time t, s."""
-        return self.positions(np.array([t]))[0]
+        return np.array(self.position_and_velocity(t)[:3])
 
     def velocity(self, t: float) -> np.ndarray:
         """Tip velocity (3,), m/s, at time t, s."""
-        return self.velocities(np.array([t]))[0]
+        return np.array(self.position_and_velocity(t)[3:])
+
+    def position_and_velocity(self, t: float) -> tuple[float, ...]:
+        """(x, y, z) m then (vx, vy, vz) m/s at one time t (s): the formulas of
+        ``positions`` and ``velocities`` in plain floats, for per-step output calcs."""
+        phi = self.phase_at(t)
+        cos_phi, sin_phi = math.cos(phi), math.sin(phi)
+        height, slope = self.spline.value_and_slope(phi)
+        omega, radius = self.angular_velocity, self.radius
+        return (
+            self.center[0] + radius * cos_phi,
+            self.center[1] + radius * sin_phi,
+            height,
+            omega * (-radius * sin_phi),
+            omega * (radius * cos_phi),
+            omega * slope,
+        )
+
+    def phase_at(self, t: float) -> float:
+        """phi(t) at one time t (s), rad (not wrapped), as a float."""
+        return self.phi_start + self.angular_velocity * (float(t) - self.t_start)
 
 
 def fit_tip_trajectory(
@@ -284,6 +396,9 @@ class Spline(LeafSystem):
         self._period_s = float(period_s)
         self._phi_start = float(phi_start)
         self._t_start = float(t_start)
+        self._angular_velocity = TWO_PI / self._period_s  # rad/s, as fit_tip_trajectory
+        # The knot angles never change: check and space them once, not at every refit.
+        self._knots = _KnotSpacing(circle_angles(n))
         self._z_points = self.DeclareVectorInputPort("z_points", n)
         initial = fit_tip_trajectory(
             self._center, self._diameter, np.zeros(n), self._period_s, phi_start, t_start
@@ -303,17 +418,20 @@ class Spline(LeafSystem):
         )
 
     def _refit(self, context: Context, state: State) -> None:
-        trajectory = fit_tip_trajectory(
+        # fit_tip_trajectory on the precomputed knot spacing; only the heights, which come
+        # from another block, are checked here.
+        z = self._z_points.Eval(context)
+        _check_heights(z)
+        trajectory = TipTrajectory(
             self._center,
             self._diameter,
-            self._z_points.Eval(context),
-            self._period_s,
             self._phi_start,
+            self._angular_velocity,
             self._t_start,
+            ConstrainedPeriodicSpline._on_knots(self._knots, z),
         )
         state.get_mutable_abstract_state(self._trajectory_index).set_value(trajectory)
 
     def _calc_tip_target(self, context: Context, output: BasicVector) -> None:
         trajectory: TipTrajectory = context.get_abstract_state(self._trajectory_index).get_value()
-        t = context.get_time()
-        output.SetFromVector(np.concatenate([trajectory.position(t), trajectory.velocity(t)]))
+        output.SetFromVector(trajectory.position_and_velocity(context.get_time()))

@@ -25,8 +25,11 @@ def damper_step(z: np.ndarray, c: np.ndarray, o_z: np.ndarray, v_z: float, T: fl
 
     ``z`` (n, m), ``c`` (n, completion in [0, 1]), ``o_z`` (n, m), ``v_z`` m/s, ``T`` s.
     """
-    completion = np.clip(np.nan_to_num(np.asarray(c, dtype=float), nan=1.0), 0.0, 1.0)
-    offsets = np.nan_to_num(np.asarray(o_z, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    # clip(nan_to_num(c, nan=1), 0, 1) in two ufuncs: maximum keeps a NaN, fmin then
+    # replaces it by 1 (fmin ignores NaN), and +-inf end at 1 and 0.
+    completion = np.fmin(np.maximum(np.asarray(c, dtype=float), 0.0), 1.0)
+    o_z = np.asarray(o_z, dtype=float)
+    offsets = np.where(np.isfinite(o_z), o_z, 0.0)
     return np.asarray(z, dtype=float) + (1.0 - completion) * v_z * T + offsets
 
 
