@@ -173,9 +173,16 @@ class IkResult:
 
 def axis_angle(axis: np.ndarray, drilling_axis: np.ndarray) -> float:
     """Angle between the tool axis and the drilling axis, rad (accurate near zero)."""
-    a = np.asarray(axis, dtype=float)
     d = np.asarray(drilling_axis, dtype=float) / np.linalg.norm(drilling_axis)
-    cross = (a[1] * d[2] - a[2] * d[1], a[2] * d[0] - a[0] * d[2], a[0] * d[1] - a[1] * d[0])
+    return _angle_to_unit(np.asarray(axis, dtype=float), d)
+
+
+def _angle_to_unit(a: np.ndarray, d: np.ndarray) -> float:
+    """``axis_angle`` for a unit ``d`` (float64 arrays): the per-update status needs no
+    normalisation or conversion (each costs about as much as the formula)."""
+    a0, a1, a2 = a.tolist()
+    d0, d1, d2 = d.tolist()
+    cross = (a1 * d2 - a2 * d1, a2 * d0 - a0 * d2, a0 * d1 - a1 * d0)
     return math.atan2(math.hypot(*cross), float(a @ d))
 
 
@@ -214,6 +221,14 @@ def null_space_projector(jacobian: np.ndarray) -> np.ndarray | None:
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _axis_jacobian(axis: np.ndarray, jacobian: np.ndarray) -> np.ndarray:
+    """d axis / dq = -[a]x J_omega (d a/dt = omega x a) for the (6, n) spatial Jacobian;
+    -[a]x written out (the same matrix product as ``-_skew(axis) @ J_omega``)."""
+    a0, a1, a2 = axis.tolist()
+    negative_skew = np.array([[-0.0, a2, -a1], [-a2, -0.0, a0], [a1, -a0, -0.0]])
+    return negative_skew @ jacobian[:3, :]
 
 
 def _csc_pattern(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -259,8 +274,9 @@ class _Osqp:
             fast.warm_start(x0, y0)
             fast.solve()
             info, solution = fast.info, fast.solution
+            # solution.x and .y are fresh arrays on every access (no copy needed).
             return (info.status_val, info.status, info.iter, info.prim_res,
-                    np.array(solution.x), np.array(solution.y))
+                    solution.x, solution.y)
         self.interface.update(q=q, l=lower, u=upper, Px=p_values, Ax=a_values)
         self.interface.warm_start(x=x0, y=y0)
         result = self.interface.solve(raise_error=False)
@@ -440,8 +456,40 @@ class MpcIk:
         self._posture_gradient = 2.0 * c.posture_weight * _UNIT / _POSTURE_UNIT**2
         self._posture_eye = self._posture_hessian * np.eye(n)
         self._task_residual = np.empty((horizon, 5))
+        self._tracking_residual = self._task_residual[:, :3]  # a view
+        # Work buffers of ``_solve`` (filled in place every solve; osqp copies its data).
+        self._stacked_jacobians = np.empty((6, n))  # [J_p; J_a]
+        self._task = np.empty((5, n))
+        self._weights = np.zeros((5, 5))  # W; the centring entries are constant
+        self._weights[3, 3] = self._weights[4, 4] = self._axis_hessian
+        self._weighted_task = np.empty((5, n))
+        self._p_values = np.empty_like(self._p_constant_values)
+        self._gradient = np.empty((horizon, n))
+        self._gradient_first, self._q_vector = self._gradient[0], self._gradient.ravel()  # views
+        self._hessian_block = self._block_extended[:-1].reshape(n, n)  # a view
+        self._bounds = np.empty_like(self._bounds_constant)
+        bounds = self._bounds  # views of its parts, made once:
+        self._lower, self._upper = bounds[0].ravel(), bounds[1].ravel()
+        self._first_accel_bounds = bounds[:, 0, self._accel]  # (2, 8)
+        self._polygon_upper_bounds = bounds[1, :, :sides]  # (N, sides)
+        self._damper_bounds = bounds[:, :, self._damper]  # (2, N, 8)
+        self._box_margins = np.empty_like(self._margins)
+        # Row views: the margin boundaries, and those intersected with a position box.
+        self._margin_rows = tuple(self._margins)
+        self._box_margin_rows = tuple(self._box_margins)
+        self._distances = np.empty_like(self._margins)
+        self._null_correction = np.empty(3)
+        # Dot products with ones test finiteness like a sum does (NaN and inf propagate),
+        # for less than ndarray.sum costs at these sizes.
+        self._ones_p = np.ones(len(self._p_constant_values))
+        self._ones_variables = np.ones(self._num_variables)
+        self._ones_polygon = np.ones(sides * n)
+        self._ones_rows = np.ones(self._num_rows)
         self._reach = c.max_tip_speed * self.period * np.arange(1, horizon + 1)
         self._reach_squared = self._reach**2
+        # A screen in Python floats, a hair below the exact test (numpy sums the squares in
+        # another order; at N = 5 einsum and any cost several times the screen).
+        self._reach_squared_screen = (self._reach_squared * (1.0 - 1e-9)).tolist()
 
         # Warm start: the plan re-expressed relative to its own first step (the next
         # base), the last step extrapolated; duals moved up one step, the last repeated.
@@ -513,57 +561,79 @@ class MpcIk:
                 intersected with the margin boundaries and approached the same way
                 (the Ik system keeps the command near the measured joints with it).
         """
+        return self._solve(np.asarray(sample.q, dtype=float), sample.tip_position, sample.axis,
+                           sample.jacobian_tip, sample.jacobian_axis, targets, dq_previous,
+                           shift, position_box)
+
+    def _solve(self, q0, tip, axis, jacobian_tip, jacobian_axis, targets, dq_previous,
+               shift, position_box) -> IkResult:
+        """``solve`` on the sample's arrays. Assembles into the preallocated buffers of
+        ``_build_constant_matrices`` (osqp copies what it is given), with the same
+        arithmetic, operation for operation, as the plain expressions in the comments."""
         started = time.perf_counter()
-        horizon, sides = self.horizon, self._sides
-        q0 = np.asarray(sample.q, dtype=float)
+        horizon = self.horizon
         q_previous = q0 if shift is None else q0 - shift
-        tip = sample.tip_position
-        jacobian_tip = sample.jacobian_tip
         inverse_gram = _inverse_gram(jacobian_tip)
         if inverse_gram is None:
             return self.hold(q_previous, tip, "singular tip Jacobian", 0, started)
-        # (5, 8): the tip Jacobian and the tilt Jacobian B J_a.
-        task = self._task_map @ np.concatenate((jacobian_tip, sample.jacobian_axis))
-        tilt = self.basis @ sample.axis  # (2,)
+        # (5, 8): the tip Jacobian and the tilt Jacobian B J_a
+        # (task = task_map @ [J_p; J_a]).
+        stacked, task = self._stacked_jacobians, self._task
+        stacked[:3] = jacobian_tip
+        stacked[3:] = jacobian_axis
+        np.matmul(self._task_map, stacked, out=task)
+        tilt = self.basis @ axis  # (2,)
 
         # Hessian block of every step: J_p' w_t J_p + w_p (I - J_p' G^-1 J_p) + (B J_a)' w_a
-        # (B J_a), written as task' W task + w_p I with G = J_p J_p' folded into W.
-        track, posture, centring = self._track_hessian, self._posture_hessian, self._axis_hessian
+        # (B J_a), written as task' W task + w_p I with G = J_p J_p' folded into W (the
+        # constant centring entries of W are set once).
+        track, posture = self._track_hessian, self._posture_hessian
         i00, i01, i02, i11, i12, i22 = (posture * value for value in inverse_gram)
-        weights = np.array([
-            [track - i00, -i01, -i02, 0.0, 0.0],
-            [-i01, track - i11, -i12, 0.0, 0.0],
-            [-i02, -i12, track - i22, 0.0, 0.0],
-            [0.0, 0.0, 0.0, centring, 0.0],
-            [0.0, 0.0, 0.0, 0.0, centring],
-        ])
-        block = self._block_extended
-        block[:-1] = (task.T @ (weights @ task) + self._posture_eye).ravel()
-        p_values = self._p_constant_values + block[self._p_block_map]
+        weights = self._weights
+        weights[:3, :3] = ((track - i00, -i01, -i02),
+                           (-i01, track - i11, -i12),
+                           (-i02, -i12, track - i22))
+        # block[:-1] = (task' @ (W @ task) + w_p I).ravel(); the last entry stays 0.
+        hessian_block = self._hessian_block
+        np.matmul(weights, task, out=self._weighted_task)
+        np.matmul(task.T, self._weighted_task, out=hessian_block)
+        hessian_block += self._posture_eye
+        # p_values = P's constant values + block[P's block map]
+        p_values = self._p_values
+        # (mode "clip": the indices are valid, and "raise" would buffer the output)
+        self._block_extended.take(self._p_block_map, out=p_values, mode="clip")
+        p_values += self._p_constant_values
 
         # Linear term (N, 8) = residual (N, 5) @ task + posture, where the posture
         # gradient w_p N_p c = w_p (c - J_p' G^-1 J_p c) puts its J_p part in the residual.
         posture_offset = q0 - self.q_nominal
         j0, j1, j2 = (jacobian_tip @ posture_offset).tolist()
         g00, g01, g02, g11, g12, g22 = inverse_gram
-        null_correction = self._posture_gradient * np.array([
-            g00 * j0 + g01 * j1 + g02 * j2,
-            g01 * j0 + g11 * j1 + g12 * j2,
-            g02 * j0 + g12 * j1 + g22 * j2,
-        ])
+        posture_gradient = self._posture_gradient
+        null_correction = self._null_correction
+        null_correction[0] = posture_gradient * (g00 * j0 + g01 * j1 + g02 * j2)
+        null_correction[1] = posture_gradient * (g01 * j0 + g11 * j1 + g12 * j2)
+        null_correction[2] = posture_gradient * (g02 * j0 + g12 * j1 + g22 * j2)
         errors = targets - tip
-        squared = np.einsum("ij,ij->i", errors, errors)
-        if np.any(squared > self._reach_squared):
-            errors *= np.minimum(1.0, self._reach / np.sqrt(squared))[:, np.newaxis]
-        residual = self._task_residual
-        residual[:, :3] = self._track_gradient * errors - null_correction
-        residual[:, 3:] = self._axis_gradient * tilt
-        gradient = residual @ task + self._posture_gradient * posture_offset
-        bounds = self._bounds_constant.copy()
+        screens = zip(errors.tolist(), self._reach_squared_screen, strict=True)
+        if any(e0 * e0 + e1 * e1 + e2 * e2 > screen for (e0, e1, e2), screen in screens):
+            squared = np.einsum("ij,ij->i", errors, errors)
+            if (squared > self._reach_squared).any():
+                errors *= np.minimum(1.0, self._reach / np.sqrt(squared))[:, np.newaxis]
+        # residual = [track_gradient * errors - null_correction, axis_gradient * tilt]
+        np.multiply(errors, self._track_gradient, out=self._tracking_residual)
+        self._tracking_residual -= null_correction
+        self._task_residual[:, 3:] = self._axis_gradient * tilt
+        # gradient = residual @ task + posture_gradient * posture_offset
+        gradient = self._gradient
+        np.matmul(self._task_residual, task, out=gradient)
+        gradient += posture_gradient * posture_offset
+        bounds = self._bounds
+        bounds[...] = self._bounds_constant
         if shift is None:
             # dq_1 - dq_0 = delta_1 - dq_prev: only the first step sees dq_prev.
-            gradient[0] += self._q_smooth * dq_previous
-            bounds[:, 0, self._accel] += dq_previous / _UNIT
+            self._gradient_first += self._q_smooth * dq_previous
+            self._first_accel_bounds += dq_previous / _UNIT
         else:
             # dq_k - dq_{k-1} = (D delta)_k - b_k with b_1 = dq_prev - shift, b_2 = shift;
             # dq_1 = delta_1 + shift.
@@ -579,25 +649,32 @@ class MpcIk:
         # Constraint matrix: only the axis-polygon blocks change.
         polygon = self.polygon_normals @ task[3:]  # (sides, 8)
         a_values = self._a_values
-        a_values[self._a_polygon_positions] = polygon.ravel()[self._a_polygon_map]
+        a_values[self._a_polygon_positions] = polygon.take(self._a_polygon_map)
 
         # Bounds. An axis already outside the polygon may not get worse, a joint already
         # beyond its margin boundary may not go further (both keep the QP feasible).
         polygon_now = self._normals_in_units @ tilt
-        bounds[1, :, :sides] = np.maximum(self._offset_in_units, polygon_now) - polygon_now
-        margins = self._margins
+        np.subtract(np.maximum(self._offset_in_units, polygon_now), polygon_now,
+                    out=self._polygon_upper_bounds)
+        margins, (lower_margin, upper_margin) = self._margins, self._margin_rows
         if position_box is not None:
-            margins = np.vstack([np.maximum(margins[0], position_box[0]),
-                                 np.minimum(margins[1], position_box[1])])
-        distances = np.minimum(
-            np.maximum(margins - q0, self._damper_clip_low), self._damper_clip_high
-        )
-        bounds[:, :, self._damper] = (self._gain_in_units * distances)[:, np.newaxis, :]
+            margins = self._box_margins
+            box_lower, box_upper = self._box_margin_rows
+            np.maximum(lower_margin, position_box[0], out=box_lower)
+            np.minimum(upper_margin, position_box[1], out=box_upper)
+            lower_margin, upper_margin = box_lower, box_upper
+        # distances = gain * min(max(margins - q0, clip_low), clip_high), in units
+        distances = self._distances
+        np.subtract(margins, q0, out=distances)
+        np.maximum(distances, self._damper_clip_low, out=distances)
+        np.minimum(distances, self._damper_clip_high, out=distances)
+        distances *= self._gain_in_units
+        self._damper_bounds[...] = distances[:, np.newaxis, :]
 
-        q_vector = gradient.ravel()
-        lower, upper = bounds[0].ravel(), bounds[1].ravel()
+        q_vector, lower, upper = self._q_vector, self._lower, self._upper
         # These sums see every input (NaN and inf propagate; "no bound" is a finite 1e30).
-        if not math.isfinite(p_values.sum() + q_vector.sum() + polygon.sum() + upper.sum()):
+        if not math.isfinite(p_values @ self._ones_p + q_vector @ self._ones_variables
+                             + polygon.ravel() @ self._ones_polygon + upper @ self._ones_rows):
             return self.hold(q_previous, tip, "non-finite input", 0, started)
 
         if not self.solver.ready:
@@ -607,7 +684,7 @@ class MpcIk:
         )
         if status not in _ACCEPTED_STATUS:
             return self.hold(q_previous, tip, status_text, iterations, started)
-        if not math.isfinite(x.sum()):
+        if not math.isfinite(x @ self._ones_variables):
             return self.hold(q_previous, tip, "non-finite solution", iterations, started)
         violation = primal_residual * _UNIT  # max |A x - z|, z the projection onto [l, u]
         if not violation <= self.config.feasibility_tolerance:
@@ -617,8 +694,11 @@ class MpcIk:
 
         # Position limits exactly (osqp meets them to its tolerance, ~1e-8 rad): a joint
         # pushed against its margin boundary for minutes must not creep past it.
-        q_plan = np.minimum(np.maximum(q0 + _UNIT * x.reshape(horizon, NUM_ARM_JOINTS),
-                                       np.minimum(margins[0], q0)), np.maximum(margins[1], q0))
+        # q_plan = min(max(q0 + UNIT x, min(lower, q0)), max(upper, q0))
+        q_plan = _UNIT * x.reshape(horizon, NUM_ARM_JOINTS)
+        q_plan += q0
+        np.maximum(q_plan, np.minimum(lower_margin, q0), out=q_plan)
+        np.minimum(q_plan, np.maximum(upper_margin, q0), out=q_plan)
         offsets = q_plan - q0
         increments = offsets.copy()
         increments[1:] -= offsets[:-1]
@@ -650,26 +730,44 @@ class ArmKinematics:
         self._instance = plant.GetModelInstanceByName(ARM_MODEL)
         self._tip = plant.GetFrameByName(tip_frame)
         self._world = plant.world_frame()
-        self._columns = np.array(
+        columns = np.array(
             [plant.GetJointByName(name, self._instance).velocity_start() for name in ARM_JOINTS]
         )
+        # The arm-only plant's velocities are the arm's, in order: the Jacobian's columns
+        # need no selection (None) then.
+        in_order = (plant.num_velocities() == NUM_ARM_JOINTS
+                    and np.array_equal(columns, np.arange(NUM_ARM_JOINTS)))
+        self._columns = None if in_order else columns
+        self._origin = np.zeros(3)  # the Jacobian's point: the tip frame's origin
+
+    def _pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[R_R_tip | p_R_tip] (3, 4) and the spatial-velocity Jacobian (6, 8) at ``q``."""
+        self._plant.SetPositions(self._context, self._instance, q)
+        pose = self._tip.CalcPoseInWorld(self._context).GetAsMatrix34()
+        jacobian = self._plant.CalcJacobianSpatialVelocity(
+            self._context, JacobianWrtVariable.kV, self._tip, self._origin,
+            self._world, self._world,
+        )
+        return pose, jacobian if self._columns is None else jacobian[:, self._columns]
+
+    def _tip_task(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(tip position, tool axis, tip Jacobian, axis Jacobian) at ``q``: what the IK's
+        update needs of ``evaluate``, without building the sample."""
+        pose, jacobian = self._pose_and_jacobian(q)
+        axis = pose[:, 2]  # (a column of a fresh array: contiguous, nobody else's)
+        return pose[:, 3], axis, jacobian[3:, :], _axis_jacobian(axis, jacobian)
 
     def evaluate(self, q: np.ndarray) -> KinematicsSample:
         q = np.asarray(q, dtype=float)
-        self._plant.SetPositions(self._context, self._instance, q)
-        pose = self._tip.CalcPoseInWorld(self._context)
-        jacobian = self._plant.CalcJacobianSpatialVelocity(
-            self._context, JacobianWrtVariable.kV, self._tip, np.zeros(3),
-            self._world, self._world,
-        )[:, self._columns]
-        axis = pose.rotation().matrix()[:, 2].copy()
+        pose, jacobian = self._pose_and_jacobian(q)
+        axis = pose[:, 2].copy()
         return KinematicsSample(
             q=q.copy(),
-            tip_position=pose.translation().copy(),
+            tip_position=pose[:, 3].copy(),
             axis=axis,
             jacobian_tip=jacobian[3:, :],
-            jacobian_axis=-_skew(axis) @ jacobian[:3, :],  # d a/dt = omega x a
-            rotation=pose.rotation().matrix().copy(),
+            jacobian_axis=_axis_jacobian(axis, jacobian),
+            rotation=np.ascontiguousarray(pose[:, :3]),
             jacobian_angular=jacobian[:3, :],
         )
 
@@ -683,7 +781,7 @@ STATUS_ITERATIONS = 4  # osqp iterations
 STATUS_HOLD_REASON = 5  # HOLD_* code below
 STATUS_DEVIATION = 6  # max |q_measured - q_command| at the update, rad | m
 STATUS_SIZE = 7
-HOLD_NONE, HOLD_DISABLED, HOLD_NO_TRAJECTORY, HOLD_SOLVER = 0, 1, 2, 3
+HOLD_NONE, HOLD_DISABLED, HOLD_NO_TRAJECTORY, HOLD_SOLVER, HOLD_BAD_MEASUREMENT = 0, 1, 2, 3, 4
 
 
 class Ik(LeafSystem):
@@ -738,6 +836,10 @@ class Ik(LeafSystem):
         self._q_initial = np.asarray(q_initial, dtype=float).copy()
         self._mpc: MpcIk | None = None
         self._kinematics: ArmKinematics | None = None
+        # Set with the QP: its d (for the status angle), and the target times after the
+        # command's time + lead (q_0's, then q_1..q_N's).
+        self._drilling_unit: np.ndarray | None = None
+        self._target_offsets: np.ndarray | None = None
         n = NUM_ARM_JOINTS
         self._q_port = self.DeclareVectorInputPort("q", n)
         self._trajectory_port = self.DeclareAbstractInputPort(
@@ -767,6 +869,9 @@ class Ik(LeafSystem):
         if self._mpc is None:
             self._mpc = MpcIk(self._limits, self._config, self._q_initial)
             self._kinematics = ArmKinematics(self._plant)
+            d = self._mpc.drilling_axis
+            self._drilling_unit = np.asarray(d, dtype=float) / np.linalg.norm(d)
+            self._target_offsets = self._period * np.arange(0, self._mpc.horizon + 1)
         return self._mpc
 
     def set_initial_command(self, context: Context, q: np.ndarray) -> None:
@@ -777,11 +882,15 @@ class Ik(LeafSystem):
             self._mpc.reset_warm_start()
 
     def _calc_q_cmd(self, context: Context, output: BasicVector) -> None:
-        command = context.get_discrete_state(self._command_index).get_value()
+        # Runs at the plant rate, between long stretches of plant code: Python floats
+        # (the same operations as start + fraction * (end - start) in numpy) cost less
+        # here than numpy's calls on 8-vectors.
+        command = context.get_discrete_state(self._command_index).get_value().tolist()
         n = NUM_ARM_JOINTS
-        start, end, t_start = command[:n], command[n : 2 * n], command[2 * n]
-        fraction = min(max((context.get_time() - t_start) / self._period, 0.0), 1.0)
-        output.SetFromVector(start + fraction * (end - start))
+        fraction = min(max((context.get_time() - command[2 * n]) / self._period, 0.0), 1.0)
+        output.SetFromVector(
+            [command[j] + fraction * (command[n + j] - command[j]) for j in range(n)]
+        )
 
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         n, config, mpc = NUM_ARM_JOINTS, self._config, self.mpc
@@ -791,46 +900,65 @@ class Ik(LeafSystem):
         dq_previous = command[2 * n + 1 :]
         has_measured = self._q_port.HasValue(context)
         measured = self._q_port.Eval(context) if has_measured else q_previous
+        # A non-finite measurement (a dropped or corrupt arm message) must not reach the
+        # kinematics (Drake rejects non-finite positions): hold, and say why; the
+        # supervisor stops on the same input.
+        measurement_ok = not has_measured or bool(np.isfinite(measured).all())
+        if not measurement_ok:
+            has_measured, measured = False, q_previous
         enabled = (not self._enable_port.HasValue(context)
                    or float(self._enable_port.Eval(context)[0]) > 0.5)
         trajectory = (self._trajectory_port.Eval(context)
                       if self._trajectory_port.HasValue(context) else None)
 
         deviation = measured - q_previous
+        largest_deviation = float(np.abs(deviation).max())
         tolerance = config.command_deviation_tolerance
-        excess = deviation - np.clip(deviation, -tolerance, tolerance)
-        # Half of what one period's velocity and acceleration limits allow, so that the
-        # QP keeps room to plan (and delta = 0 stays feasible from rest).
-        pull = 0.5 * np.minimum(mpc.step_limit, mpc.acceleration_step_limit)
-        shift = np.clip(excess, -pull, pull)
-        sample = self._kinematics.evaluate(q_previous + shift)
+        if largest_deviation <= tolerance:
+            # The usual case: the command is near the measurement; the base is the command.
+            shift, q_base = None, q_previous
+        else:  # (also when the deviation is NaN)
+            excess = deviation - np.clip(deviation, -tolerance, tolerance)
+            # Half of what one period's velocity and acceleration limits allow, so that the
+            # QP keeps room to plan (and delta = 0 stays feasible from rest).
+            pull = 0.5 * np.minimum(mpc.step_limit, mpc.acceleration_step_limit)
+            shift = np.clip(excess, -pull, pull)
+            q_base = q_previous + shift
+            if not shift.any():
+                shift = None
+        tip, axis, jacobian_tip, jacobian_axis = self._kinematics._tip_task(q_base)
 
         tip_error = math.nan  # no trajectory: nothing to compare with
         if trajectory is not None:
-            times = t + config.command_lead_s + self._period * np.arange(0, mpc.horizon + 1)
+            times = (t + config.command_lead_s) + self._target_offsets
             positions = np.asarray(trajectory.positions(times), dtype=float)
-            tip_error = float(np.linalg.norm(sample.tip_position - positions[0]))
-        if not enabled:
-            result, reason = mpc.hold(q_previous, sample.tip_position, "disabled"), HOLD_DISABLED
+            error = tip - positions[0]
+            tip_error = math.sqrt(error.dot(error))  # |error|, as np.linalg.norm does it
+        if not measurement_ok:
+            result = mpc.hold(q_previous, tip, "non-finite measured joints")
+            reason = HOLD_BAD_MEASUREMENT
+        elif not enabled:
+            result, reason = mpc.hold(q_previous, tip, "disabled"), HOLD_DISABLED
         elif trajectory is None:
-            result = mpc.hold(q_previous, sample.tip_position, "no trajectory")
+            result = mpc.hold(q_previous, tip, "no trajectory")
             reason = HOLD_NO_TRAJECTORY
         else:
             box = (measured - tolerance, measured + tolerance) if has_measured else None
-            result = mpc.solve(sample, positions[1:], dq_previous,
-                               shift if np.any(shift) else None, box)
+            result = mpc._solve(q_base, tip, axis, jacobian_tip, jacobian_axis, positions[1:],
+                                dq_previous, shift, box)
             reason = HOLD_NONE if result.solved else HOLD_SOLVER
 
-        new_command = np.concatenate(
-            [q_previous, result.q_plan[0], [t], result.increments[0]]
-        )
-        discrete_state.get_mutable_vector(self._command_index).SetFromVector(new_command)
-        status = np.zeros(STATUS_SIZE)
+        # Written into the state's views (no temporary vectors).
+        new_command = discrete_state.get_mutable_value(self._command_index)
+        new_command[:n] = q_previous
+        new_command[n : 2 * n] = result.q_plan[0]
+        new_command[2 * n] = t
+        new_command[2 * n + 1 :] = result.increments[0]
+        status = discrete_state.get_mutable_value(self._status_index)
         status[STATUS_SOLVED] = float(result.solved)
         status[STATUS_SOLVE_TIME] = result.solve_time_s
         status[STATUS_TIP_ERROR] = tip_error
-        status[STATUS_AXIS_ANGLE] = axis_angle(sample.axis, mpc.drilling_axis)
+        status[STATUS_AXIS_ANGLE] = _angle_to_unit(axis, self._drilling_unit)
         status[STATUS_ITERATIONS] = result.iterations
         status[STATUS_HOLD_REASON] = reason
-        status[STATUS_DEVIATION] = float(np.max(np.abs(deviation)))
-        discrete_state.get_mutable_vector(self._status_index).SetFromVector(status)
+        status[STATUS_DEVIATION] = largest_deviation if measurement_ok else math.nan

@@ -19,6 +19,7 @@ from craniodrill.diagrams.workcell import (
     solve_tool_posture,
 )
 from craniodrill.systems.ik import (
+    HOLD_BAD_MEASUREMENT,
     HOLD_DISABLED,
     STATUS_AXIS_ANGLE,
     STATUS_DEVIATION,
@@ -512,3 +513,16 @@ def test_benchmark_reports_every_key(plant):
     for key in ("solve_ms_median", "tracking_rms_um", "max_axis_angle_deg"):
         assert f"drake_diffik_{key}" in report
     assert report["drake_diffik_tracking_rms_um"] < 5.0
+
+
+def test_ik_system_holds_on_a_non_finite_measurement(plant, home, circle):
+    measured = home.copy()
+    measured[3] = np.nan  # a corrupt arm message
+    diagram, ik, simulator = build_ik_diagram(plant, home, circle, feedback=False,
+                                              measured=measured)
+    simulator.AdvanceTo(0.5)
+    ik_context = ik.GetMyContextFromRoot(simulator.get_context())
+    np.testing.assert_array_equal(ik.GetOutputPort("q_cmd").Eval(ik_context), home)
+    status = ik.GetOutputPort("ik_status").Eval(ik_context)
+    assert status[STATUS_SOLVED] == 0.0 and status[STATUS_HOLD_REASON] == HOLD_BAD_MEASUREMENT
+    assert np.isnan(status[STATUS_DEVIATION])
