@@ -140,7 +140,9 @@ def _make_sim_station(
 
     builder = DiagramBuilder()
     time_step = scenario.simulation.time_step
-    plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=time_step), builder)
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(time_step=time_step, use_sampled_output_ports=False), builder
+    )
     add_workcell(plant)
     arm = plant.GetModelInstanceByName(ARM_MODEL)
     for index, name in enumerate(ARM_JOINTS):
