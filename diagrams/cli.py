@@ -83,6 +83,20 @@ def _make_parser() -> argparse.ArgumentParser:
     image.add_argument("--max-time", type=float, default=400.0,
                        help="longest trial, simulated seconds (default 400)")
     image.add_argument("--workers", type=int, default=2, help="parallel trial processes")
+    force = dataset_kinds.add_parser(
+        "force", help="20 Hz force, tip motion and completion at the drill (index.json, "
+        "trials/)"
+    )
+    force.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    force.add_argument("--trials", type=int, required=True, help="seeded trials to record")
+    force.add_argument("--out", metavar="DIR", required=True)
+    force.add_argument("--first-seed", type=int, default=2000)
+    force.add_argument("--mode", choices=("image", "oracle"), default="image",
+                       help="completion estimate driving the loop (default image: the "
+                       "paper's image-only trials)")
+    force.add_argument("--max-time", type=float, default=600.0,
+                       help="longest trial, simulated seconds (default 600)")
+    force.add_argument("--workers", type=int, default=2, help="parallel trial processes")
 
     train = commands.add_parser("train", help="train a perception network (CPU, seeded)")
     train_kinds = train.add_subparsers(dest="network", metavar="WHAT", required=True)
@@ -96,6 +110,13 @@ def _make_parser() -> argparse.ArgumentParser:
     train_image.add_argument("--seed", type=int, default=0)
     train_image.add_argument("--time-limit", type=float, default=1680.0,
                              help="stop training after this many seconds (default 28 min)")
+
+    train_force = train_kinds.add_parser("force", help="the force LSTM (320x7 -> 80)")
+    _add_force_lstm_arguments(train_force, weights_flag="--out")
+    train_force.add_argument("--steps", type=int, default=4000)
+    train_force.add_argument("--seed", type=int, default=0)
+    train_force.add_argument("--time-limit", type=float, default=1500.0,
+                             help="stop training after this many seconds (default 25 min)")
 
     calibrate = commands.add_parser(
         "calibrate", help="fit a checkpoint's progress-bar calibration on its val split"
@@ -115,6 +136,14 @@ def _make_parser() -> argparse.ArgumentParser:
     evaluate_image.add_argument("--split", default="test", choices=("train", "val", "test"))
     evaluate_image.add_argument("--out", metavar="DIR", required=True)
 
+    evaluate_force = evaluate_kinds.add_parser(
+        "force", help="acc(dt) curve, its line fit (stored in the weights) and LSTM time "
+        "(force_eval.json, force_accuracy.png)"
+    )
+    _add_force_lstm_arguments(evaluate_force, weights_flag="--weights")
+    evaluate_force.add_argument("--split", default="test", choices=("train", "val", "test"))
+    evaluate_force.add_argument("--out", metavar="DIR", required=True)
+
     scenario = commands.add_parser("scenario", help="print the embedded default scenario")
     scenario.add_argument("--check", metavar="FILE",
                           help="validate FILE instead and print the merged scenario")
@@ -128,6 +157,15 @@ def _add_image_net_arguments(parser: argparse.ArgumentParser) -> None:
                         help="dataset folder (default runs/dataset_image_<kind>)")
     parser.add_argument("--weights", metavar="FILE", default=None,
                         help="checkpoint (default models/image_net_<kind>.pt)")
+
+
+def _add_force_lstm_arguments(parser: argparse.ArgumentParser, weights_flag: str) -> None:
+    """--kind, --data and the checkpoint of the commands that train or read a force LSTM."""
+    parser.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    parser.add_argument("--data", metavar="DIR", default=None,
+                        help="dataset folder (default runs/dataset_force_<kind>)")
+    parser.add_argument(weights_flag, dest="weights", metavar="FILE", default=None,
+                        help="checkpoint (default models/force_lstm_<kind>.pt)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -190,6 +228,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    if args.dataset == "force":
+        return _dataset_force(args)
     from craniodrill.diagrams.dataset import record_image_dataset
 
     try:
@@ -205,6 +245,29 @@ def _dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_force(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.force_dataset import record_force_dataset
+
+    try:
+        index = record_force_dataset(
+            args.kind, args.trials, Path(args.out), first_seed=args.first_seed, mode=args.mode,
+            max_time_s=args.max_time, workers=args.workers,
+        )
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps({"out": str(args.out), "rows": index["rows"], "counts": index["counts"],
+                      "outcomes": [entry["outcome"] for entry in index["trials"]]}, indent=2))
+    return 0
+
+
+def _force_paths(args: argparse.Namespace) -> tuple[Path, Path]:
+    from craniodrill.models import MODELS_DIR
+
+    data = Path(args.data or f"runs/dataset_force_{args.kind}")
+    return data, Path(args.weights or MODELS_DIR / f"force_lstm_{args.kind}.pt")
+
+
 def _default_paths(args: argparse.Namespace, weights: str | None) -> tuple[Path, Path]:
     from craniodrill.models import MODELS_DIR
 
@@ -213,6 +276,8 @@ def _default_paths(args: argparse.Namespace, weights: str | None) -> tuple[Path,
 
 
 def _train(args: argparse.Namespace) -> int:
+    if args.network == "force":
+        return _train_force(args)
     data, out = _default_paths(args, args.out)
     if not (data / "index.json").is_file():
         print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
@@ -232,24 +297,73 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_model_card(weights: Path, metadata: dict, data: Path) -> Path:
+def _train_force(args: argparse.Namespace) -> int:
+    data, out = _force_paths(args)
+    if not (data / "index.json").is_file():
+        print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
+              f"`craniodrill dataset force --kind {args.kind} --out {data}`)", file=sys.stderr)
+        return EXIT_USAGE
+    from craniodrill.perception.force_lstm import (
+        accuracy_curve,
+        load_force_lstm,
+        train_force_lstm,
+        write_accuracy_fit,
+    )
+
+    try:
+        metadata = train_force_lstm(data, out, steps=args.steps, seed=args.seed,
+                                    time_limit_s=args.time_limit)
+        # A first fit of acc(dt) on the val split, so the weights work in fusion at once;
+        # `evaluate force` replaces it with the held-out test split's.
+        fit = accuracy_curve(load_force_lstm(out), data, split="val")
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    write_accuracy_fit(out, fit["a"], fit["b"], split="val")
+    metadata["acc_fit"] = {"a": fit["a"], "b": fit["b"], "split": "val"}
+    card = write_model_card(out, metadata, data, _force_dataset_command(data))
+    print(json.dumps({"out": str(out), "card": str(card), "val_metrics": metadata["val_metrics"],
+                      "acc_fit_val": metadata["acc_fit"],
+                      "wall_time_s": metadata["wall_time_s"]}, indent=2, default=str))
+    return 0
+
+
+def _force_dataset_command(data: Path) -> str | None:
+    index = json.loads((data / "index.json").read_text())
+    recorded = index.get("recorded_with")
+    if not recorded:
+        return None
+    return (f"craniodrill dataset force --kind {index['kind']} --trials {recorded['trials']} "
+            f"--first-seed {recorded['first_seed']} --mode {recorded['mode']} "
+            f"--max-time {recorded['max_time_s']} --out {data}")
+
+
+def _image_dataset_command(data: Path) -> str | None:
+    index = json.loads((data / "index.json").read_text())
+    recorded = index.get("recorded_with")
+    if not recorded:
+        return None
+    return (f"craniodrill dataset image --kind {index['kind']} --trials {recorded['trials']} "
+            f"--first-seed {recorded['first_seed']} --frame-period {recorded['frame_period_s']} "
+            f"--max-time {recorded['max_time_s']} --out {data}")
+
+
+def write_model_card(
+    weights: Path, metadata: dict, data: Path, dataset_command: str | None = None
+) -> Path:
     """``<weights>.json`` beside the checkpoint: its metadata (less the loss history) and
     the commands that reproduce it, readable without torch."""
     index = json.loads((data / "index.json").read_text())
-    recorded = index.get("recorded_with")
-    dataset_command = (
-        f"craniodrill dataset image --kind {index['kind']} --trials {recorded['trials']} "
-        f"--first-seed {recorded['first_seed']} --frame-period {recorded['frame_period_s']} "
-        f"--max-time {recorded['max_time_s']} --out {data}"
-        if recorded else None
-    )
+    if dataset_command is None:
+        dataset_command = _image_dataset_command(data)
     card = {
         **{key: value for key, value in metadata.items() if key != "history"},
         "final_losses": metadata["history"][-1] if metadata.get("history") else None,
         "dataset_counts": index.get("counts"),
         "reproduce": [command for command in (dataset_command, " ".join(
             ["craniodrill", *metadata["command_line"][1:]])) if command],
-        "note": "trained on simulated frames of the project's specimen and camera models",
+        "note": "trained on simulated data of the project's specimen, sensor and camera "
+                "models",
     }
     path = weights.with_suffix(".json")
     path.write_text(json.dumps(card, indent=1, default=str) + "\n")
@@ -278,6 +392,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    if args.network == "force":
+        return _evaluate_force(args)
     data, weights = _default_paths(args, args.weights)
     for path in (data / "index.json", weights):
         if not path.is_file():
@@ -294,6 +410,47 @@ def _evaluate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "image_eval.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
+    return 0
+
+
+def _evaluate_force(args: argparse.Namespace) -> int:
+    data, weights = _force_paths(args)
+    for path in (data / "index.json", weights):
+        if not path.is_file():
+            print(f"craniodrill: {path}: not found", file=sys.stderr)
+            return EXIT_USAGE
+    from craniodrill.perception.force_lstm import (
+        evaluate_force,
+        load_force_lstm,
+        plot_accuracy_curve,
+        write_accuracy_fit,
+    )
+
+    try:
+        result = evaluate_force(load_force_lstm(weights), data, split=args.split)
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    # The fit fusion reads (w2 = acc(dt) / 100) comes from this evaluation, never the
+    # paper's constants.
+    write_accuracy_fit(weights, result["a"], result["b"], split=args.split)
+    card = weights.with_suffix(".json")
+    if card.is_file():
+        content = json.loads(card.read_text())
+        content["acc_fit"] = {"a": result["a"], "b": result["b"], "split": args.split}
+        content["force_eval"] = {key: result[key] for key in
+                                 ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")}
+        card.write_text(json.dumps(content, indent=1, default=str) + "\n")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"kind": args.kind, **result, "weights": str(weights), "dataset": str(data),
+              "note": "simulated: held-out trials of the project's specimen and sensor models"}
+    (out / "force_eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_accuracy_curve(result, out / "force_accuracy.png",
+                        title=f"force LSTM ({args.kind}, {args.split}): "
+                        f"acc(0) = {result['acc_at_0']:.1f} %")
+    print(json.dumps({key: value for key, value in result.items() if key not in
+                      ("acc_curve", "dt_s")}, indent=2))
     return 0
 
 

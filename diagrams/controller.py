@@ -1,9 +1,10 @@
 """The controller: completion estimation -> planner -> spline -> IK -> supervisor.
 
 ``add_controller(builder, scenario, sources, start)`` adds every block to any
-DiagramBuilder, each under its DESIGN.md name (``image_completion``, ``fusion``,
-``plane_fit``, ``z_planner``, ``spline``, ``ik``, ``supervisor``), and connects them by
-port name. ``sources`` maps the signals the controller reads to output ports of whatever
+DiagramBuilder, each under its DESIGN.md name (``image_completion``, ``force_completion``
+(``perception.mode: image_force`` only), ``fusion``, ``plane_fit``, ``z_planner``,
+``spline``, ``ik``, ``supervisor``), and connects them by port name.
+``sources`` maps the signals the controller reads to output ports of whatever
 is outside it — the simulated or the hardware station and, in simulation, the world:
 
     arm.position_measured, arm.tool_pose, force_sensor.force      (always)
@@ -31,7 +32,7 @@ from craniodrill.diagrams.scenario import Scenario, ScenarioError
 from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex, solve_retract_posture
 from craniodrill.diagrams.world import camera_pose
 from craniodrill.models import MODELS_DIR
-from craniodrill.systems.fusion import Fusion
+from craniodrill.systems.fusion import Fusion, force_weights
 from craniodrill.systems.ik import Ik
 from craniodrill.systems.oracle_completion import OracleCompletion
 from craniodrill.systems.plane_fit import PlaneFit
@@ -39,7 +40,10 @@ from craniodrill.systems.spline import Spline, circle_points_xy
 from craniodrill.systems.supervisor import Supervisor
 from craniodrill.systems.z_planner import ZPlanner
 
-BLOCKS = ("image_completion", "fusion", "plane_fit", "z_planner", "spline", "ik", "supervisor")
+BLOCKS = (
+    "image_completion", "force_completion", "fusion", "plane_fit", "z_planner", "spline", "ik",
+    "supervisor",
+)
 
 
 @dc.dataclass(frozen=True)
@@ -120,6 +124,63 @@ def make_image_completion(scenario: Scenario) -> System:
     )
 
 
+def force_weights_path(scenario: Scenario) -> Path:
+    """The force LSTM's checkpoint: ``perception.force_weights``, or the shipped
+    ``models/force_lstm_<kind>.pt`` for the specimen kind."""
+    configured = scenario.perception.force_weights
+    if configured:
+        return Path(configured)
+    return Path(MODELS_DIR) / f"force_lstm_{scenario.specimen.kind}.pt"
+
+
+def load_force_network(scenario: Scenario):
+    """The trained force LSTM for the specimen kind, with its ``acc_fit`` checked."""
+    path = force_weights_path(scenario)
+    if not path.is_file():
+        raise ScenarioError(
+            f"perception.force_weights: no checkpoint at {path} (train one with "
+            f"`craniodrill train force --kind {scenario.specimen.kind}`)"
+        )
+    from craniodrill.perception.force_lstm import load_force_lstm
+
+    try:
+        model = load_force_lstm(path)
+    except ValueError as error:
+        raise ScenarioError(f"perception.force_weights: {error}") from error
+    fit = model.metadata.get("acc_fit")
+    if not fit or not all(np.isfinite([fit.get("a", np.nan), fit.get("b", np.nan)])):
+        raise ScenarioError(
+            f"perception.force_weights: {path} has no acc_fit (run `craniodrill evaluate "
+            f"force --kind {scenario.specimen.kind}`)"
+        )
+    return model
+
+
+def make_force_completion(scenario: Scenario, model) -> System:
+    """The ``force_completion`` block running ``model`` (a loaded force LSTM)."""
+    from craniodrill.perception.force_lstm import make_predictor
+    from craniodrill.systems.force_completion import ForceCompletion
+
+    config = model.config
+    return ForceCompletion(
+        make_predictor(model, threads=scenario.perception.force_threads),
+        window=config.window, horizon=config.horizon, rate_hz=config.rate_hz,
+        center=np.asarray(scenario.planner.center, dtype=float), n=scenario.planner.n,
+    )
+
+
+def make_fusion(scenario: Scenario, force_model=None) -> System:
+    """``fusion``: image only, or image + force with w2 from the model's ``acc_fit``."""
+    planner = scenario.planner
+    if force_model is None:
+        return Fusion(planner.n, planner.m, planner.rate_hz)
+    config, fit = force_model.config, force_model.metadata["acc_fit"]
+    return Fusion(
+        planner.n, planner.m, planner.rate_hz, force_window=config.horizon,
+        force_weights_k=force_weights(config.horizon, config.rate_hz, fit["a"], fit["b"]),
+    )
+
+
 def add_controller(
     builder: DiagramBuilder,
     scenario: Scenario,
@@ -144,7 +205,15 @@ def add_controller(
     image_completion = block(
         "image_completion", lambda: _default_image_completion(scenario, points_xy)
     )
-    fusion = block("fusion", lambda: Fusion(planner.n, planner.m, planner.rate_hz))
+    with_force = scenario.perception.mode == "image_force"
+    force_model = None
+    if with_force and not ("force_completion" in replace and "fusion" in replace):
+        force_model = load_force_network(scenario)
+    force_completion = (
+        block("force_completion", lambda: make_force_completion(scenario, force_model))
+        if with_force else None
+    )
+    fusion = block("fusion", lambda: make_fusion(scenario, force_model))
     plane_fit = block(
         "plane_fit",
         lambda: PlaneFit(
@@ -195,6 +264,11 @@ def add_controller(
         }.get(name, name)
         connect(external(source), image_completion, name)
     connect(image_completion.GetOutputPort("c_image"), fusion, "c_image")
+    if force_completion is not None:
+        connect(external("force_sensor.force"), force_completion, "force")
+        connect(external("arm.tool_pose"), force_completion, "tip_pose")
+        for port in ("c_force", "c_force_valid", "drill_index"):
+            connect(force_completion.GetOutputPort(port), fusion, port)
     connect(fusion.GetOutputPort("c"), plane_fit, "c")
     connect(z_planner.GetOutputPort("z_points"), plane_fit, "z_points")
     connect(fusion.GetOutputPort("c"), z_planner, "c")
@@ -216,7 +290,9 @@ def add_controller(
         connect(no_stop.get_output_port(), supervisor, "e_stop")
 
     systems = {
-        "image_completion": image_completion, "fusion": fusion, "plane_fit": plane_fit,
+        "image_completion": image_completion,
+        **({"force_completion": force_completion} if force_completion is not None else {}),
+        "fusion": fusion, "plane_fit": plane_fit,
         "z_planner": z_planner, "spline": spline, "ik": ik, "supervisor": supervisor,
     }
     return Controller(systems=systems, q_cmd=supervisor.GetOutputPort("q_cmd"))

@@ -54,6 +54,11 @@ class PerceptionConfig:
     # Points of the circle closer than this (xy) to the drill tip are hidden under the
     # drill in the camera's view, m.
     occlusion_radius: float = 0.002
+    # image_force mode: the force LSTM's checkpoint ("": the shipped
+    # models/force_lstm_<kind>.pt); fusion's weights come from its acc_fit metadata.
+    force_weights: str = ""
+    # Torch threads of the force LSTM in the loop (one is faster than two for its size).
+    force_threads: int = 1
 
 
 @dc.dataclass

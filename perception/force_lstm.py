@@ -562,11 +562,14 @@ def load_force_lstm(path: str | Path) -> ForceLstm:
     return model
 
 
-def write_accuracy_fit(checkpoint_path: str | Path, a: float, b: float) -> None:
-    """Stores ``metadata["acc_fit"] = {"a": a, "b": b}`` (acc(Δt) = a Δt + b, %, Δt in s)
-    in the checkpoint, for fusion's weights w2."""
+def write_accuracy_fit(
+    checkpoint_path: str | Path, a: float, b: float, split: str | None = None
+) -> None:
+    """Stores ``metadata["acc_fit"] = {"a": a, "b": b, "split": split}`` (acc(Δt) = a Δt +
+    b, %, Δt in s; ``split``: the dataset split it was measured on) in the checkpoint,
+    for fusion's weights w2."""
     checkpoint = _read_checkpoint(checkpoint_path)
-    checkpoint["metadata"]["acc_fit"] = {"a": float(a), "b": float(b)}
+    checkpoint["metadata"]["acc_fit"] = {"a": float(a), "b": float(b), "split": split}
     path = Path(checkpoint_path)
     temporary = path.with_name(path.name + ".tmp")
     torch.save(checkpoint, str(temporary))

@@ -27,6 +27,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
+from craniodrill.systems.fusion import drill_index_of
+
 N_FEATURES = 7
 
 
@@ -98,6 +100,7 @@ class ForceCompletion(LeafSystem):
         output_ports:
         - c_force
         - c_force_valid
+        - drill_index
 
     - ``force`` (3, N): the force sensor's latest sample (force on the specimen, F_R).
     - ``tip_pose`` (abstract ``RigidTransform`` X_R_tip): the drill tip in F_R.
@@ -105,6 +108,10 @@ class ForceCompletion(LeafSystem):
       the drill at t + (k+1)/f, i.e. at the trajectory point k+1 ahead of the drill's
       (one point per tick: 320 points per 16 s turn at 20 Hz). Zeros until valid.
     - ``c_force_valid`` (1): 1 once a full window (L rows) has been seen, else 0.
+    - ``drill_index`` (1): the trajectory point nearest the tip (``fusion.drill_index_of``
+      over ``n`` points) at the tick of the last prediction: what ``c_force`` is ahead
+      of. Fusion places the K values from there, so a prediction and its place never
+      come from different ticks.
 
     ``predict(window (L, 7) raw SI units) -> (K,)`` is the deployed network
     (``perception.force_lstm.predict`` bound to a loaded model). A periodic unrestricted
@@ -119,9 +126,12 @@ class ForceCompletion(LeafSystem):
         horizon: int = 80,
         rate_hz: float = 20.0,
         center: tuple[float, float] | np.ndarray = (0.0, 0.0),
+        n: int = 320,
     ):
         super().__init__()
         self._predict = predict
+        self._center = np.asarray(center, dtype=float)[:2]
+        self._n = int(n)
         self._horizon = int(horizon)
         self.update_seconds: list[float] = []  # wall time of each network call (benchmark)
         self._force = self.DeclareVectorInputPort("force", 3)
@@ -131,12 +141,13 @@ class ForceCompletion(LeafSystem):
         self._window = self.DeclareAbstractState(
             AbstractValue.Make(ForceFeatureWindow(window, rate_hz, center))
         )
-        # c_force (K) then the valid flag (1).
-        self._output = self.DeclareDiscreteState(self._horizon + 1)
+        # c_force (K), the valid flag (1), the drill index of the prediction (1).
+        self._output = self.DeclareDiscreteState(self._horizon + 2)
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
         from_state = {self.discrete_state_ticket(self._output)}
         self.DeclareVectorOutputPort("c_force", self._horizon, self._calc_c_force, from_state)
         self.DeclareVectorOutputPort("c_force_valid", 1, self._calc_valid, from_state)
+        self.DeclareVectorOutputPort("drill_index", 1, self._calc_drill_index, from_state)
 
     def _stored(self, context: Context) -> np.ndarray:
         return context.get_discrete_state(self._output).value()
@@ -145,13 +156,17 @@ class ForceCompletion(LeafSystem):
         output.SetFromVector(self._stored(context)[: self._horizon])
 
     def _calc_valid(self, context: Context, output) -> None:
-        output.SetFromVector(self._stored(context)[self._horizon :])
+        output.SetFromVector(self._stored(context)[self._horizon : self._horizon + 1])
+
+    def _calc_drill_index(self, context: Context, output) -> None:
+        output.SetFromVector(self._stored(context)[self._horizon + 1 :])
 
     def _update(self, context: Context, state: State) -> EventStatus:
         window: ForceFeatureWindow = (
             state.get_mutable_abstract_state(self._window).get_mutable_value()
         )
-        window.push(self._force.Eval(context), self._tip_pose.Eval(context).translation())
+        tip = self._tip_pose.Eval(context).translation()
+        window.push(self._force.Eval(context), tip)
         if not window.ready:
             return EventStatus.Succeeded()
         start = time.perf_counter()
@@ -162,5 +177,8 @@ class ForceCompletion(LeafSystem):
                 f"force_completion: predict returned shape {c_force.shape}, "
                 f"expected ({self._horizon},)"
             )
-        state.get_mutable_discrete_state(self._output).set_value(np.append(c_force, 1.0))
+        drill_index = drill_index_of(tip[:2], self._center, self._n)
+        state.get_mutable_discrete_state(self._output).set_value(
+            np.concatenate([c_force, [1.0, float(drill_index)]])
+        )
         return EventStatus.Succeeded()

@@ -17,18 +17,30 @@ def upsample_periodic(values: np.ndarray, n: int) -> np.ndarray:
     """Periodic linear interpolation of m evenly spaced values (the first at index 0) to
     n evenly spaced points."""
     values = np.asarray(values, dtype=float)
-    m = len(values)
+    left, right, left_weight, right_weight = _upsampling(len(values), n)
+    return left_weight * values[left] + right_weight * values[right]
+
+
+def _upsampling(m: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``upsample_periodic``'s neighbour indices (left, right) and their weights
+    (1 - fraction, fraction), n each: they depend on m and n only."""
     position = np.arange(n) * m / n
     left = np.floor(position).astype(int) % m
     right = (left + 1) % m
     fraction = position - np.floor(position)
-    return (1.0 - fraction) * values[left] + fraction * values[right]
+    return left, right, 1.0 - fraction, fraction
 
 
 def force_weights(k: int, f: float, a: float, b: float) -> np.ndarray:
-    """w2 for the K force predictions: acc(Δt) = a Δt + b (%), Δt = i / f, i = 1..K,
-    clipped to [0, 1]."""
-    dt = np.arange(1, k + 1) / f
+    """w2 for the K force predictions: acc(Δt_i) / 100 with acc(Δt) = a Δt + b (%) and
+    Δt_i = i / f, i = 0..K-1, clipped to [0, 1].
+
+    Δt_i is where the force network's own evaluation puts output i on its accuracy curve
+    (``perception.force_lstm.accuracy_curve``: output i, the value i + 1 samples ahead,
+    at Δt = i / f, so that Δt = 0 is the paper's acc(0)), which the line a, b was fitted
+    to: each output is weighted by its own measured accuracy.
+    """
+    dt = np.arange(k) / f
     return np.clip((a * dt + b) / 100.0, 0.0, 1.0)
 
 
@@ -46,7 +58,8 @@ def fuse(
         indices = (drill_index + 1 + np.arange(len(c_force))) % n
         w2 = np.asarray(w2_force)
         c[indices] = (1.0 - w2) * c[indices] + w2 * np.asarray(c_force)
-    return np.clip(c, 0.0, 1.0)
+    # np.clip(c, 0, 1) (NaN stays NaN) without np.clip's per-call overhead.
+    return np.minimum(np.maximum(c, 0.0), 1.0)
 
 
 def drill_index_of(tip_xy: np.ndarray, center: np.ndarray, n: int) -> int:
@@ -64,12 +77,15 @@ class Fusion(LeafSystem):
         input_ports:
         - c_image
         - c_force (only with force)
+        - c_force_valid (only with force)
         - drill_index (only with force)
         output_ports:
         - c
 
-    ``c_image``: m, in [0, 1]. ``c_force``: K, in [0, 1]. ``drill_index``: 1, the
-    trajectory index under the drill. ``c``: n, in [0, 1], never decreasing; updated
+    ``c_image``: m, in [0, 1]. ``c_force``: K, in [0, 1]. ``c_force_valid``: 1; while it
+    is below 0.5 (the force network has no full window yet) c is image-only.
+    ``drill_index``: 1, the trajectory index under the drill when ``c_force`` was made.
+    ``c``: n, in [0, 1], never decreasing; updated
     periodically at ``rate_hz``.
     """
 
@@ -83,10 +99,13 @@ class Fusion(LeafSystem):
     ):
         super().__init__()
         self._n = n
+        # The up-sampling from m to n points is fixed: its indices and weights once.
+        self._left, self._right, self._left_weight, self._right_weight = _upsampling(m, n)
         self._c_image = self.DeclareVectorInputPort("c_image", m)
         self._use_force = force_window > 0
         if self._use_force:
             self._c_force = self.DeclareVectorInputPort("c_force", force_window)
+            self._c_force_valid = self.DeclareVectorInputPort("c_force_valid", 1)
             self._drill_index = self.DeclareVectorInputPort("drill_index", 1)
             self._w2 = np.asarray(force_weights_k, dtype=float)
         self._state = self.DeclareDiscreteState(n)
@@ -94,9 +113,12 @@ class Fusion(LeafSystem):
         self.DeclareStateOutputPort("c", self._state)
 
     def _update(self, context, discrete_state) -> None:
-        c_image_n = upsample_periodic(self._c_image.Eval(context), self._n)
+        c_image = self._c_image.Eval(context)
+        # upsample_periodic(c_image, n) on the precomputed indices and weights.
+        c_image_n = (self._left_weight * c_image[self._left]
+                     + self._right_weight * c_image[self._right])
         c_force = drill_index = None
-        if self._use_force:
+        if self._use_force and self._c_force_valid.Eval(context)[0] >= 0.5:
             c_force = self._c_force.Eval(context)
             drill_index = int(self._drill_index.Eval(context)[0])
         fused = fuse(c_image_n, c_force, drill_index or 0, self._w2 if self._use_force else None)

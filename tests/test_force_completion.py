@@ -68,6 +68,7 @@ def stepped_block(window: int, horizon: int, predict):
     builder.ExportInput(block.GetInputPort("tip_pose"), "tip_pose")
     builder.ExportOutput(block.GetOutputPort("c_force"), "c_force")
     builder.ExportOutput(block.GetOutputPort("c_force_valid"), "c_force_valid")
+    builder.ExportOutput(block.GetOutputPort("drill_index"), "drill_index")
     diagram = builder.Build()
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
@@ -88,6 +89,8 @@ def test_force_completion_runs_at_20_hz_and_validates_after_a_window():
     simulator.AdvanceTo(0.17)  # tick 0.15: the 4th row fills the window
     assert valid.Eval(context)[0] == 1.0 and len(predict.windows) == 1
     np.testing.assert_allclose(c_force.Eval(context), [0.0, 0.5, 1.0])  # clipped
+    # The tip at (4 mm, 0) about the centre: phi = 0, point n / 2 of the n = 320.
+    assert diagram.GetOutputPort("drill_index").Eval(context)[0] == 160.0
     simulator.AdvanceTo(1.02)  # ticks 0.20 ... 1.00: 17 more
     assert len(predict.windows) == 18
     first = predict.windows[0]

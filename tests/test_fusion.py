@@ -23,7 +23,7 @@ def test_upsample_is_periodic_linear_interpolation():
 
 def test_force_weights_follow_the_accuracy_line():
     w = force_weights(4, 20.0, a=-7.94, b=81.43)
-    np.testing.assert_allclose(w, (81.43 - 7.94 * np.arange(1, 5) / 20.0) / 100.0)
+    np.testing.assert_allclose(w, (81.43 - 7.94 * np.arange(4) / 20.0) / 100.0)  # acc(0) first
     assert np.all(force_weights(80, 20.0, a=-50.0, b=60.0) >= 0.0)  # clipped at 0
 
 
@@ -72,4 +72,41 @@ def test_fusion_system_output_never_decreases(frames):
         c = fusion.get_output_port(0).Eval(context)
         assert np.all(c >= previous - 1e-15) and np.all((c >= 0) & (c <= 1))
         np.testing.assert_allclose(c, np.maximum(previous, upsample_periodic(frame, 16)))
+        previous = c.copy()
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    ticks=st.lists(
+        st.tuples(
+            st.lists(st.floats(0, 1), min_size=4, max_size=4),  # c_image
+            st.lists(st.floats(-0.2, 1.2), min_size=3, max_size=3),  # c_force
+            st.booleans(),  # c_force_valid
+            st.integers(0, 15),  # drill_index
+        ),
+        min_size=1, max_size=5,
+    )
+)
+def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(ticks):
+    w2 = force_weights(3, 20.0, a=-100.0, b=90.0)  # 0.9, 0.85, 0.8
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2)
+    context = fusion.CreateDefaultContext()
+    simulator = Simulator(fusion, context)
+    ports = {name: fusion.GetInputPort(name)
+             for name in ("c_image", "c_force", "c_force_valid", "drill_index")}
+    previous = np.zeros(16)
+    for k, (c_image, c_force, valid, index) in enumerate(ticks):
+        ports["c_image"].FixValue(context, c_image)
+        ports["c_force"].FixValue(context, c_force)
+        ports["c_force_valid"].FixValue(context, [1.0 if valid else 0.0])
+        ports["drill_index"].FixValue(context, [float(index)])
+        simulator.AdvanceTo(0.1 * k + 0.05)
+        c = fusion.GetOutputPort("c").Eval(context)
+        expected = upsample_periodic(np.array(c_image), 16)
+        if valid:  # the three points after the drill's, by their weights
+            ahead = (index + 1 + np.arange(3)) % 16
+            expected[ahead] = (1 - w2) * expected[ahead] + w2 * np.array(c_force)
+        expected = np.maximum(previous, np.clip(expected, 0.0, 1.0))
+        np.testing.assert_allclose(c, expected, atol=1e-12)
+        assert np.all(c >= previous) and np.all((c >= 0) & (c <= 1))
         previous = c.copy()

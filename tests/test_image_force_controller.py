@@ -1,0 +1,71 @@
+"""perception.mode image_force: the controller adds force_completion and feeds fusion."""
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydrake.systems.analysis import Simulator
+
+from craniodrill.diagrams.controller import force_weights_path, load_force_network
+from craniodrill.diagrams.scenario import ScenarioError, load_scenario
+from craniodrill.diagrams.trial import build_trial
+from craniodrill.perception.force_lstm import (
+    CHECKPOINT_FORMAT,
+    ForceLstm,
+    ForceLstmConfig,
+    save_checkpoint,
+)
+from craniodrill.systems.fusion import force_weights
+
+
+def untrained_checkpoint(path: Path, acc_fit: dict | None) -> Path:
+    """A force LSTM checkpoint with the default sizes and untrained weights: enough to
+    test the wiring (what it predicts does not matter here)."""
+    torch.manual_seed(0)
+    config = ForceLstmConfig()
+    model = ForceLstm(config)
+    model.set_normalisation(np.zeros(7), np.ones(7))
+    metadata = {"format": CHECKPOINT_FORMAT, "config": asdict(config)}
+    if acc_fit is not None:
+        metadata["acc_fit"] = acc_fit
+    save_checkpoint(model, path, metadata)
+    return path
+
+
+def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
+    weights = untrained_checkpoint(tmp_path / "force.pt", {"a": -8.0, "b": 80.0, "split": "val"})
+    scenario = load_scenario(overrides=[
+        "perception.mode=image_force", f"perception.force_weights={weights}",
+        "simulation.progress=false", "simulation.max_time_s=17",
+    ])
+    assert force_weights_path(scenario) == weights
+    trial = build_trial(scenario)
+    force_completion, fusion = trial.controller["force_completion"], trial.controller["fusion"]
+    simulator = Simulator(trial.diagram)
+    root = simulator.get_mutable_context()
+    fusion_context = fusion.GetMyContextFromRoot(root)
+    force_context = force_completion.GetMyContextFromRoot(root)
+    simulator.AdvanceTo(15.0)  # less than one window (L = 320 ticks at 20 Hz = 16 s)
+    assert fusion.GetInputPort("c_force_valid").Eval(fusion_context)[0] == 0.0
+    simulator.AdvanceTo(16.5)
+    assert fusion.GetInputPort("c_force_valid").Eval(fusion_context)[0] == 1.0
+    c_force = force_completion.GetOutputPort("c_force").Eval(force_context)
+    assert c_force.shape == (80,) and np.all((c_force >= 0) & (c_force <= 1))
+    index = fusion.GetInputPort("drill_index").Eval(fusion_context)[0]
+    assert 0 <= index < scenario.planner.n and index == int(index)
+    # w2 from the checkpoint's acc_fit: output k weighted by acc(k / f) / 100.
+    np.testing.assert_allclose(fusion._w2, force_weights(80, 20.0, -8.0, 80.0))
+
+
+def test_image_force_needs_a_fitted_checkpoint(tmp_path: Path):
+    missing = load_scenario(overrides=[
+        "perception.mode=image_force", f"perception.force_weights={tmp_path / 'none.pt'}"])
+    with pytest.raises(ScenarioError, match="perception.force_weights: no checkpoint"):
+        load_force_network(missing)
+    unfitted = untrained_checkpoint(tmp_path / "unfitted.pt", acc_fit=None)
+    scenario = load_scenario(overrides=[
+        "perception.mode=image_force", f"perception.force_weights={unfitted}"])
+    with pytest.raises(ScenarioError, match="has no acc_fit"):
+        load_force_network(scenario)
