@@ -43,7 +43,12 @@ class _SignalEncoder:
 
     def encode(self, values: np.ndarray, utime: int) -> bytes:
         doubles = np.asarray(values, dtype=">f8").tobytes()
-        return self._head + doubles + self._names + struct.pack(">q", utime)
+        return self.wrap(doubles, struct.pack(">q", utime))
+
+    def wrap(self, doubles: bytes, stamp: bytes) -> bytes:
+        """The message around its values packed as big-endian ``doubles`` and its packed
+        timestamp ``stamp``."""
+        return b"".join((self._head, doubles, self._names, stamp))
 
 
 class SignalLogger(LeafSystem):
@@ -62,19 +67,29 @@ class SignalLogger(LeafSystem):
         super().__init__()
         self._writer = writer
         self._ports = {}
-        self._encoders = {}
+        # Made once, so that a sample only evaluates, converts and writes: per signal its
+        # channel, encoder and byte range in the sample's packed doubles.
+        self._signals: list[tuple[str, _SignalEncoder, int, int]] = []
+        offset = 0
         for name, size in signals.items():
             self._ports[name] = self.DeclareVectorInputPort(name, size)
-            self._encoders[name] = _SignalEncoder([str(i) for i in range(size)])
+            encoder = _SignalEncoder([str(i) for i in range(size)])
+            self._signals.append((signal_channel(name), encoder, 8 * offset, 8 * (offset + size)))
+            offset += size
+        self._inputs = list(self._ports.values())
         self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._publish)
 
     def _publish(self, context) -> None:
-        if self._writer.closed:
+        if self._writer.closed or not self._inputs:
             return
         utime = int(round(context.get_time() * 1e6))
-        for name, port in self._ports.items():
-            data = self._encoders[name].encode(port.Eval(context), utime)
-            self._writer.write(utime, signal_channel(name), data)
+        stamp = struct.pack(">q", utime)
+        # One big-endian conversion for all signals of the sample.
+        values = np.concatenate([port.Eval(context) for port in self._inputs])
+        doubles = values.astype(">f8").tobytes()
+        write = self._writer.write
+        for channel, encoder, begin, end in self._signals:
+            write(utime, channel, encoder.wrap(doubles[begin:end], stamp))
         self._writer.flush()
 
 
@@ -104,7 +119,10 @@ class PoseToVector(LeafSystem):
         )
 
     def _calc(self, context, output) -> None:
-        pose = self._pose.Eval(context)
-        axis = pose.rotation().col(2)
-        angle = float(np.arccos(np.clip(-axis[2], -1.0, 1.0)))
-        output.SetFromVector(np.r_[pose.translation(), angle])
+        # One matrix as floats: column 3 is the position, (2, 2) the tool axis' z.
+        (_, _, _, x), (_, _, _, y), (_, _, axis_z, z) = (
+            self._pose.Eval(context).GetAsMatrix34().tolist()
+        )
+        # numpy's arccos (not math.acos, which can differ in the last bit): same log as ever.
+        angle = float(np.arccos(min(max(-axis_z, -1.0), 1.0)))
+        output.SetFromVector([x, y, z, angle])

@@ -71,10 +71,13 @@ deep-copies abstract state twice per unrestricted update (into the scratch state
 back; measured: two ``__deepcopy__`` calls per event). A plain copy of the three grid
 arrays (3 x 41 x 1280 doubles, 1.3 MB) costs about 300 us per update, so the grid is
 split into angular blocks with copy-on-write: a copy shares every block and a write
-first copies the one or two blocks under the burr (~64 angular cells each). Copies stay
-independent values (a cloned Context never sees a later write); a copy costs ~9 us.
-Measured here (2 shared cores): ``SpecimenModel.step`` 75-120 us in contact (~15 us in
-the air), one ``Specimen`` update 135-190 us in a diagram, Drake's overhead included.
+first copies the one or two blocks under the burr (~64 angular cells each); the
+``point_completion`` array is shared read only the same way. Copies stay independent
+values (a cloned Context never sees a later write); a copy costs ~3 us. A step in the air
+needs no array operation: a table of the untouched top's maxima per tile of 16 angular cells
+and row range bounds the window (``_tile_range_max``). Measured here (2 shared cores):
+one ``Specimen`` update ~75 us in contact and ~10 us in the air (Drake's input and state
+access included), 85-115 us in contact inside a simulator with Drake's two copies.
 """
 
 import dataclasses as dc
@@ -315,6 +318,21 @@ def _normalised(field: np.ndarray) -> np.ndarray:
     return (field - np.min(field)) / span if span > 0.0 else np.zeros_like(field)
 
 
+def _tile_range_max(heights: np.ndarray, tile_cells: int) -> np.ndarray:
+    """``bound[t, i, j]``: the largest of ``heights`` (rows, columns) over rows i..j (i <= j)
+    and the columns of tile t (``tile_cells`` wide), so that a window's highest cell is
+    bounded by a few table look-ups."""
+    rows, columns = heights.shape
+    tiles = -(-columns // tile_cells)
+    padded = np.full((rows, tiles * tile_cells), -np.inf)
+    padded[:, :columns] = heights
+    tile_max = padded.reshape(rows, tiles, tile_cells).max(axis=2).T  # (tiles, rows)
+    bound = np.full((tiles, rows, rows), -np.inf)
+    for low in range(rows):
+        bound[:, low, low:] = np.maximum.accumulate(tile_max[:, low:], axis=1)
+    return bound
+
+
 class _CowGrid:
     """Per-cell fields in angular blocks, copy-on-write (see the module docstring)."""
 
@@ -333,10 +351,11 @@ class _CowGrid:
 
     def __deepcopy__(self, memo: dict) -> "_CowGrid":
         twin = _CowGrid.__new__(_CowGrid)
-        twin.__dict__.update(self.__dict__)
+        twin.__dict__ = self.__dict__.copy()
         twin.blocks = self.blocks.copy()
-        twin._owners = self._owners.copy()
-        # Neither copy owns the shared blocks any more: both copy before writing.
+        # Neither copy owns the shared blocks any more: both copy before writing. The
+        # owner list stays shared: an entry names the one grid (token) that may write that
+        # block in place, and a grid's token changes whenever it is copied.
         self._token = object()
         twin._token = object()
         return twin
@@ -396,7 +415,8 @@ class Contact:
 _THROUGH = 1.0 - 1e-9  # completion that counts as cut through (rounding of summed cuts)
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
-_NORMAL_SIGN = np.array([1.0, 1.0, -1.0])  # (dx, dy, h) -> outward normal (dx, dy, -h)
+_NO_SUMMARY = (0.0, 0.0, 0.0, 0.0)  # contact summary of a step without contact
+_TILE_CELLS = 16  # angular cells per tile of the air test's height bound (``_top_bound``)
 
 
 def _no_contact() -> Contact:
@@ -404,7 +424,10 @@ def _no_contact() -> Contact:
 
 
 class SpecimenState:
-    """The specimen's changing state (what the Context holds)."""
+    """The specimen's changing state (what the Context holds).
+
+    Copies share what they have not written since: the grid's blocks and the
+    ``point_completion`` array (read only once shared; replace it rather than write it)."""
 
     def __init__(self, grid: _CowGrid, n_points: int, n_bleeds: int):
         self.grid = grid
@@ -426,11 +449,13 @@ class SpecimenState:
     def __deepcopy__(self, memo: dict) -> "SpecimenState":
         # Runs twice per Drake update: kept lean (no copy-module machinery).
         twin = SpecimenState.__new__(SpecimenState)
-        twin.__dict__.update(self.__dict__)
+        twin.__dict__ = self.__dict__.copy()
         twin.grid = self.grid.__deepcopy__(memo)
-        twin.point_completion = self.point_completion.copy()
-        twin.bleeding_active = self.bleeding_active.copy()
-        twin.bleeding_start = self.bleeding_start.copy()
+        if self.point_completion.flags.writeable:  # shared from now on: the writer copies
+            self.point_completion.setflags(write=False)
+        if self.bleeding_active.size:  # no sites (egg): the empty arrays are safely shared
+            twin.bleeding_active = self.bleeding_active.copy()
+            twin.bleeding_start = self.bleeding_start.copy()
         return twin
 
 
@@ -469,18 +494,24 @@ class SpecimenModel:
             [
                 self.grid_x,
                 self.grid_y,
+                np.zeros_like(self.top0),  # room for the ball's half-chord h in the window
                 self.top0,
                 self.bottom,
                 self.stiffness,
                 self.cell_area,
                 self.vertical_thickness * _THROUGH,  # removed depth that counts as cut through
+                self.vertical_thickness,
             ]
         )
+        # Padded by ``_pad`` columns (periodic): a window is one slice, never two.
         self._constants = np.concatenate([constants, constants[:, :, : self._pad]], axis=2)
+        self._top_bound = _tile_range_max(self._constants[3], _TILE_CELLS)
         self.spin_direction = float(np.sign(config.spindle_direction) or 1.0)
         self._center_x, self._center_y = (float(v) for v in self.center)
         self._inner_radius = float(self.radii[0])
-        self._normal_sign = _NORMAL_SIGN / self.burr_radius
+        self._inverse_radius = 1.0 / self.burr_radius
+        self._groove_low = self.middle_row - self._groove_rows
+        self._groove_high = self.middle_row + self._groove_rows
         self.state = self.initial_state()
 
     # -- construction ----------------------------------------------------------------------
@@ -512,7 +543,6 @@ class SpecimenModel:
             )
         self.top0 = top
         self.surface_normal_z = normal[..., 2]
-        self._row_max_top = np.max(top, axis=1)
 
     def _make_thickness_and_stiffness(self) -> None:
         config, material = self.config, self.material
@@ -603,11 +633,20 @@ class SpecimenModel:
         completion at the circle points, force and contact summary.
         """
         st = self.state if state is None else state
+        tip = np.asarray(tip_position, dtype=float).tolist()
+        axis = np.asarray(tool_axis, dtype=float).tolist()
+        contact = self._step(tip, axis, dt, st)
+        return _no_contact() if contact is None else contact
+
+    def _step(
+        self, tip: list[float], tool_axis: list[float], dt: float, st: SpecimenState
+    ) -> Contact | None:
+        """``step`` on plain floats; None: no contact (the state is written either way)."""
         a = self.burr_radius
-        ax, ay, az = np.asarray(tool_axis, dtype=float).tolist()
+        ax, ay, az = tool_axis
         norm = math.sqrt(ax * ax + ay * ay + az * az)
         axis = (ax / norm, ay / norm, az / norm)
-        tx, ty, tz = np.asarray(tip_position, dtype=float).tolist()
+        tx, ty, tz = tip
         center = (tx - a * axis[0], ty - a * axis[1], tz - a * axis[2])
         previous = st.previous_center
         if previous is not None and dt > 0.0:
@@ -621,6 +660,10 @@ class SpecimenModel:
         st.previous_center = center
         st.elapsed += dt
         contact = self._contact(center, axis, velocity, dt, st)
+        if contact is None:
+            st.force = _ZERO3
+            st.contact_summary = _NO_SUMMARY
+            return None
         st.force = contact.force
         st.contact_summary = (
             contact.interference_volume,
@@ -638,8 +681,9 @@ class SpecimenModel:
         velocity: tuple[float, float, float],
         dt: float,
         st: SpecimenState,
-    ) -> Contact:
-        """The window computation of ``step`` (kept to few numpy calls: ~40 per step)."""
+    ) -> Contact | None:
+        """The window computation of ``step`` (kept to few numpy calls: ~40 in contact, a few
+        table look-ups in the air); None: no contact."""
         a = self.burr_radius
         a2 = a * a
         cx, cy, cz = center
@@ -651,30 +695,36 @@ class SpecimenModel:
         inside_rows = row_low <= row_high and rho_c > a
         if not inside_rows or abs(rho_c - self.circle_radius) > self.config.grid_half_width - a:
             contact = self._off_grid_contact(center, dt, st)
-            if not inside_rows or contact.off_grid:
+            if not inside_rows or contact is not None:
                 return contact
-        if cz - a >= self._row_max_top[row_low : row_high + 1].max():
-            return _no_contact()  # in the air: the fast path before the first touch
         cell_c = (math.atan2(uy, ux) + math.pi) / self.angle_step
         half = a / (max(rho_c - a, 1e-9) * self.angle_step)
         first = math.ceil(cell_c - half)
         width = min(math.floor(cell_c + half) - first + 1, self._pad, self.n_angular)
         if width <= 0:
-            return _no_contact()
+            return None
         start = first % self.n_angular
+        # In the air: the ball's lowest point (cz - a <= every cell's z_ball) is at or above
+        # the untouched top of every window cell, so nothing cuts or presses.
+        bottom_z, bound = cz - a, self._top_bound
+        for tile in range(start // _TILE_CELLS, (start + width - 1) // _TILE_CELLS + 1):
+            if bound[tile, row_low, row_high] > bottom_z:
+                break
+        else:
+            return None
         rows = slice(row_low, row_high + 1)
         # One contiguous copy of the window: ufuncs on strided views run 3x slower.
         window = self._constants[:, rows, start : start + width].copy()
         window[0] -= cx
         window[1] -= cy
-        # window: dx, dy, top0, bottom, stiffness, area, through depth
-        top0, bottom, stiffness, area, through_depth = window[2:7]
-        offsets = window[0:2]
-        squares = offsets * offsets
+        # window: dx, dy, h (filled below), top0, bottom, stiffness, area, through depth,
+        # vertical thickness
+        geometry = window[0:3]  # dx, dy, h: the ball's outward normal times a
+        top0, bottom, stiffness, area, through_depth = window[3:8]
+        squares = window[0:2] * window[0:2]
         rho2 = squares[0] + squares[1]
         h2 = a2 - rho2
         under = h2 > 0.0
-        geometry = window[0:3].copy()  # dx, dy, h: the ball's outward normal times a
         h = geometry[2]
         np.sqrt(np.maximum(h2, 0.0, out=h2), out=h)  # ball half-chord over each cell, m
         ball_bottom = cz - h
@@ -698,17 +748,21 @@ class SpecimenModel:
             radial = np.sqrt(np.maximum(radial2, (material.min_cutting_speed * a) ** 2))
             radial *= -material.cut_rate * dt / a
             cut = np.expm1(radial, out=radial)
-            cut *= delta
-            np.negative(cut, out=cut)
-            np.minimum(cut, material.max_removal_speed * dt, out=cut)
-            removed += cut
-            removed_volume = float(np.vdot(cut, area))
-        e = bottom - ball_bottom
-        e *= under
-        e *= removed >= through_depth
-        pressing = np.count_nonzero(e > 0.0) > 0
+            cut *= delta  # minus the first order cut, m
+            # Capped and subtracted as a negative number (saves a negation; exact).
+            np.maximum(cut, -(material.max_removal_speed * dt), out=cut)
+            removed -= cut
+            removed_volume = -float(np.vdot(cut, area))
+        # The membrane only shows where a cell is cut through.
+        through = removed >= through_depth
+        pressing = False
+        if np.count_nonzero(through):
+            e = bottom - ball_bottom
+            e *= under
+            e *= through
+            pressing = np.count_nonzero(e > 0.0) > 0
         if not cutting and not pressing:
-            return _no_contact()
+            return None
         if st.any_bleeding:
             bleeding = self._bleeding_factor(window[0] + cx, window[1] + cy, st)
             stiffness = stiffness * bleeding
@@ -718,8 +772,11 @@ class SpecimenModel:
         shell_load = np.minimum(delta, h + h)
         shell_load *= area
         flat_geometry = geometry.reshape(3, -1)
-        shell_force = (flat_geometry @ (stiffness * shell_load).ravel()) * self._normal_sign
-        membrane_force = _ZERO3
+        # Sums of (dx, dy, h) times the cell loads; times (1, 1, -1) / a: the outward normal.
+        inverse_a = self._inverse_radius
+        gx, gy, gz = (flat_geometry @ (stiffness * shell_load).ravel()).tolist()
+        shell = (gx * inverse_a, gy * inverse_a, gz * -inverse_a)
+        membrane = (0.0, 0.0, 0.0)
         membrane_area = 0.0
         penetration = 0.0
         if pressing:
@@ -733,17 +790,20 @@ class SpecimenModel:
                 depth_now > material.membrane_rupture_depth, material.membrane_torn_factor, 1.0
             )
             weight = (material.membrane_stiffness * e) * factor * area
-            membrane_force = (flat_geometry @ weight.ravel()) * self._normal_sign
+            gx, gy, gz = (flat_geometry @ weight.ravel()).tolist()
+            membrane = (gx * inverse_a, gy * inverse_a, gz * -inverse_a)
             membrane_area = float(np.vdot(contact_mask, area))
             penetration = float(e.max())
-        force = shell_force + membrane_force
-        force += friction_factor * self._friction(force, velocity, axis)
+        normal = [s + m for s, m in zip(shell, membrane, strict=True)]
+        friction = self._friction(normal, velocity, axis)
+        force = [f + friction_factor * r for f, r in zip(normal, friction, strict=True)]
         st.grid.write(rows, runs, fields)
-        self._update_points(st, first, width, row_low, row_high, removed)
+        if cutting:
+            self._update_points(st, start, row_low, removed, window[8])
         return Contact(
-            force=force,
-            shell_force=shell_force,
-            membrane_force=membrane_force,
+            force=np.array(force),
+            shell_force=np.array(shell),
+            membrane_force=np.array(membrane) if pressing else _ZERO3,
             interference_volume=float(shell_load.sum()),
             shell_contact_area=float(np.vdot(delta > 0.0, area)),
             membrane_contact_area=membrane_area,
@@ -754,10 +814,10 @@ class SpecimenModel:
 
     def _friction(
         self,
-        normal_force: np.ndarray,
+        normal_force: Sequence[float],
         velocity: tuple[float, float, float],
         axis: tuple[float, float, float],
-    ) -> np.ndarray:
+    ) -> tuple[float, float, float]:
         """Friction along the horizontal motion and spindle drag across it, N."""
         ax, ay, az = axis
         vx, vy, vz = velocity
@@ -765,15 +825,17 @@ class SpecimenModel:
         mx, my, mz = vx - ax * along, vy - ay * along, vz - az * along
         speed = math.sqrt(mx * mx + my * my + mz * mz)
         if speed <= 0.0:
-            return _ZERO3
+            return (0.0, 0.0, 0.0)
         mx, my, mz = mx / speed, my / speed, mz / speed
-        fx, fy, fz = normal_force.tolist()
+        fx, fy, fz = normal_force
         # Full friction above 0.1 mm/s; less when nearly still (no direction to pull in).
         scale = min(speed / 1e-4, 1.0) * math.sqrt(fx * fx + fy * fy + fz * fz)
         mu, spin = self.material.friction, self.material.spin_friction * self.spin_direction
         drag = (ay * mz - az * my, az * mx - ax * mz, ax * my - ay * mx)  # axis x motion
-        return scale * np.array(
-            [mu * mx + spin * drag[0], mu * my + spin * drag[1], mu * mz + spin * drag[2]]
+        return (
+            scale * (mu * mx + spin * drag[0]),
+            scale * (mu * my + spin * drag[1]),
+            scale * (mu * mz + spin * drag[2]),
         )
 
     def _bleeding_factor(self, x: np.ndarray, y: np.ndarray, st: SpecimenState) -> np.ndarray:
@@ -787,13 +849,14 @@ class SpecimenModel:
 
     def _off_grid_contact(
         self, c: tuple[float, float, float], dt: float, st: SpecimenState
-    ) -> Contact:
-        """Contact with the untouched surface outside the annulus (force, no removal)."""
+    ) -> Contact | None:
+        """Contact with the untouched surface outside the annulus (force, no removal);
+        None: no contact."""
         a = self.burr_radius
         surface, normal = self.surface.height_and_normal(np.array(c[0]), np.array(c[1]))
         depth = float(surface) - (c[2] - a)
         if not np.isfinite(depth) or depth <= 0.0:
-            return _no_contact()
+            return None
         st.off_grid_contact_time += dt
         load = np.pi * a * min(depth, a) ** 2  # interference volume of a ball in a flat face
         force = -self.material.stiffness * load * np.asarray(normal, dtype=float).reshape(3)
@@ -805,23 +868,39 @@ class SpecimenModel:
         return contact
 
     def _update_points(
-        self, st: SpecimenState, first: int, width: int, row_low: int, row_high: int, removed
+        self,
+        st: SpecimenState,
+        start: int,
+        row_low: int,
+        removed: np.ndarray,
+        thickness: np.ndarray,
     ) -> None:
-        low = max(row_low, self.middle_row - self._groove_rows)
-        high = min(row_high, self.middle_row + self._groove_rows)
+        """Raises the circle points' completion from a window's removed depth and vertical
+        thickness (rows from ``row_low``, angular cells from ``start``)."""
+        rows, width = removed.shape
+        low = max(row_low, self._groove_low) - row_low
+        high = min(row_low + rows - 1, self._groove_high) - row_low
         if low > high:
             return
         per_point = self.config.grid_cells_per_point
-        column0 = (-first) % per_point
+        column0 = (-start) % per_point  # the window column of the first circle point
         if column0 >= width:
             return
-        band = removed[low - row_low : high - row_low + 1, column0::per_point]
-        columns = (first + column0 + per_point * np.arange(band.shape[1])) % self.n_angular
-        completion = _completion(band, self.vertical_thickness[low : high + 1, columns])
-        points = columns // per_point
-        st.point_completion[points] = np.maximum(
-            st.point_completion[points], completion.max(axis=0)
-        )
+        groove = slice(low, high + 1)
+        ratio = removed[groove, column0::per_point] / thickness[groove, column0::per_point]
+        # ``_completion`` is monotone in the ratio, so the groove's largest completion is
+        # that of its largest ratio (>= 0; below _THROUGH < 1 it needs no clipping).
+        completion = ratio.max(axis=0)
+        completion[completion >= _THROUGH] = 1.0
+        if not st.point_completion.flags.writeable:  # shared with a copy of the state
+            st.point_completion = st.point_completion.copy()
+        point = (start + column0) // per_point
+        if point + completion.size <= self.n:
+            known = st.point_completion[point : point + completion.size]
+            np.maximum(known, completion, out=known)
+        else:  # the window wraps round phi = pi
+            points = np.arange(point, point + completion.size) % self.n
+            st.point_completion[points] = np.maximum(st.point_completion[points], completion)
         if st.bleeding_active.size:
             starting = ~st.bleeding_active & (
                 st.point_completion[self.bleeding_points] >= self.bleeding_onset
@@ -957,6 +1036,9 @@ def start_height(model: SpecimenModel) -> float:
     return float(np.max(model.surface_height(x, y)))
 
 
+_SUCCEEDED = EventStatus.Succeeded()  # the update's (copied) status, made once
+
+
 class Specimen(LeafSystem):
     """The simulated specimen: the burr's tip pose in, reaction force and truth out.
 
@@ -1024,20 +1106,20 @@ class Specimen(LeafSystem):
 
     def _update(self, context: Context, state: State) -> EventStatus:
         pose: RigidTransform = self._tip_pose.Eval(context)
+        # One matrix as floats: columns 2 and 3 are the tool axis and the tip position.
+        (_, _, ax, tx), (_, _, ay, ty), (_, _, az, tz) = pose.GetAsMatrix34().tolist()
         specimen_state = state.get_mutable_abstract_state(self._state_index).get_mutable_value()
-        self.model.step(
-            pose.translation(), pose.rotation().matrix()[:, 2], self._period_s, specimen_state
-        )
-        return EventStatus.Succeeded()
+        self.model._step([tx, ty, tz], [ax, ay, az], self._period_s, specimen_state)
+        return _SUCCEEDED
 
     def _calc_force(self, context: Context, output) -> None:
         output.SetFromVector(self.specimen_state(context).force)
 
     def _calc_completion(self, context: Context, output) -> None:
-        output.SetFromVector(self.model.completion_at_points(self.specimen_state(context)))
+        output.SetFromVector(self.specimen_state(context).point_completion)  # copies
 
     def _calc_membrane_depth(self, context: Context, output) -> None:
-        output.SetFromVector([self.specimen_state(context).max_membrane_depth])
+        output.SetAtIndex(0, self.specimen_state(context).max_membrane_depth)
 
     def _calc_contact_summary(self, context: Context, output) -> None:
         output.SetFromVector(self.specimen_state(context).contact_summary)
