@@ -13,6 +13,10 @@ Figures (keys of ``benchmark.json``):
   of the deployed network alone on 2 torch threads (``perception.image_net.measure_fps``
   on that trial's last frames); ``image_trial_*`` its outcome. Skipped, with the reason
   under ``image_trial_skipped``, when the egg weights are not in ``models/``.
+- ``realtime_factor_full_trial``: the same trial with ``perception.mode: image_force``
+  (camera, image network, force LSTM, fusion); ``lstm_ms_median`` / ``_p99``: the force
+  network's call per 20 Hz tick in that trial; ``full_trial_*`` its outcome. Skipped,
+  with the reason under ``full_trial_skipped``, without both checkpoints in ``models/``.
 - ``ik_*`` / ``drake_diffik_*``: see ``craniodrill.diagrams.ik_benchmark``.
 - ``machine``: what it ran on.
 """
@@ -107,6 +111,34 @@ def benchmark_image_trial(scenario: Scenario) -> dict:
     }
 
 
+def benchmark_full_trial(scenario: Scenario) -> dict:
+    import copy
+
+    from craniodrill.diagrams.controller import force_weights_path, image_weights_path
+    from craniodrill.diagrams.trial import run_trial
+
+    scenario = copy.deepcopy(scenario)
+    scenario.perception.mode = "image_force"
+    scenario.simulation.progress = False
+    for weights in (image_weights_path(scenario), force_weights_path(scenario)):
+        if not weights.is_file():
+            return {"full_trial_skipped": f"no checkpoint at {weights}"}
+    seen: dict = {}
+
+    def keep_systems(trial, root) -> None:
+        seen["force_completion"] = trial.controller["force_completion"]
+
+    with tempfile.TemporaryDirectory() as folder:
+        summary = run_trial(scenario, out_dir=Path(folder), on_chunk=keep_systems)
+    return {
+        "realtime_factor_full_trial": summary["realtime_factor"],
+        **_percentiles_ms(seen["force_completion"].update_seconds, "lstm_ms"),
+        "full_trial_outcome": summary["outcome"],
+        "full_trial_simulated_s": summary["simulated_time_s"],
+        "full_trial_wall_s": summary["wall_time_s"],
+    }
+
+
 def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) -> dict:
     from craniodrill.diagrams.ik_benchmark import benchmark_ik
 
@@ -115,6 +147,8 @@ def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) ->
         results.update(benchmark_oracle_trial(scenario))
     if only in (None, "image"):
         results.update(benchmark_image_trial(scenario))
+    if only in (None, "full"):
+        results.update(benchmark_full_trial(scenario))
     if only in (None, "ik"):
         results.update(benchmark_ik())
     out_dir.mkdir(parents=True, exist_ok=True)

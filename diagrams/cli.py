@@ -54,7 +54,8 @@ def _make_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(benchmark)
     benchmark.add_argument("--out", metavar="DIR", default="runs/benchmark",
                            help="output folder (default runs/benchmark)")
-    benchmark.add_argument("--only", choices=("trial", "image", "ik"), help="run one group only")
+    benchmark.add_argument("--only", choices=("trial", "image", "full", "ik"),
+                           help="run one group only")
 
     sweep = commands.add_parser(
         "sweep", help="N seeded trials of one specimen kind (sweep.json, one folder a trial)"
@@ -97,6 +98,8 @@ def _make_parser() -> argparse.ArgumentParser:
     force.add_argument("--max-time", type=float, default=600.0,
                        help="longest trial, simulated seconds (default 600)")
     force.add_argument("--workers", type=int, default=2, help="parallel trial processes")
+    force.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
+                       default=[], help="scenario override applied to every trial")
 
     train = commands.add_parser("train", help="train a perception network (CPU, seeded)")
     train_kinds = train.add_subparsers(dest="network", metavar="WHAT", required=True)
@@ -229,6 +232,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _dataset(args: argparse.Namespace) -> int:
     if args.dataset == "force":
+        load_scenario(overrides=args.overrides)  # one-line errors before any process starts
         return _dataset_force(args)
     from craniodrill.diagrams.dataset import record_image_dataset
 
@@ -251,7 +255,7 @@ def _dataset_force(args: argparse.Namespace) -> int:
     try:
         index = record_force_dataset(
             args.kind, args.trials, Path(args.out), first_seed=args.first_seed, mode=args.mode,
-            max_time_s=args.max_time, workers=args.workers,
+            max_time_s=args.max_time, workers=args.workers, overrides=tuple(args.overrides),
         )
     except ValueError as error:
         print(f"craniodrill: {error}", file=sys.stderr)
@@ -335,7 +339,8 @@ def _force_dataset_command(data: Path) -> str | None:
         return None
     return (f"craniodrill dataset force --kind {index['kind']} --trials {recorded['trials']} "
             f"--first-seed {recorded['first_seed']} --mode {recorded['mode']} "
-            f"--max-time {recorded['max_time_s']} --out {data}")
+            f"--max-time {recorded['max_time_s']} --out {data}"
+            + "".join(f" --set {override}" for override in recorded.get("overrides", [])))
 
 
 def _image_dataset_command(data: Path) -> str | None:

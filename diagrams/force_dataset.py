@@ -147,9 +147,11 @@ def record_force_dataset(
     max_time_s: float = 600.0,
     workers: int = 2,
     progress: bool = True,
+    overrides: tuple[str, ...] = (),
 ) -> dict:
     """Records ``trials`` seeded trials of ``kind`` into ``out_dir`` (module docstring);
-    returns the index (also written to ``out_dir/index.json``)."""
+    ``overrides`` (scenario ``key=value``) apply to every trial. Returns the index (also
+    written to ``out_dir/index.json``)."""
     from craniodrill.diagrams.dataset import run_trial_jobs, split_of_trials
 
     if kind not in ("egg", "mouse"):
@@ -167,7 +169,8 @@ def record_force_dataset(
     splits = split_of_trials(trials, first_seed)
     # With several workers, one torch thread each (the image network in the loop).
     threads = ("perception.image_threads=1",) if workers > 1 else ()
-    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, threads)
+    extra = (*threads, *overrides)
+    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)
             for t in range(trials)]
     entries = run_trial_jobs(record_trial, jobs, workers, f"force dataset {kind}", progress)
     entries.sort(key=lambda entry: entry["trial"])
@@ -180,7 +183,7 @@ def record_force_dataset(
                    for split in ("train", "val", "test")},
         "rows": int(sum(e["rows"] for e in entries)),
         "recorded_with": {"trials": trials, "first_seed": first_seed, "mode": mode,
-                          "max_time_s": max_time_s},
+                          "max_time_s": max_time_s, "overrides": list(overrides)},
         "note": "simulated: force and ground truth of the project's specimen and sensor models",
     }
     (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
