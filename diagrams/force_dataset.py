@@ -138,6 +138,25 @@ def record_trial(
             "outcome": summary["outcome"], "drilling_time_s": summary["drilling_time_s"]}
 
 
+def _recorded_entries(
+    out_dir: Path, kind: str, mode: str, max_time_s: float, overrides: tuple[str, ...]
+) -> dict[int, dict]:
+    """The trials an earlier run already recorded into ``out_dir`` with the same settings
+    (by trial number), whose tables are on disk: a longer or interrupted recording
+    resumes instead of starting over."""
+    path = out_dir / INDEX
+    if not path.is_file():
+        return {}
+    index = json.loads(path.read_text())
+    settings = index.get("recorded_with", {})
+    if (index.get("kind") != kind or settings.get("mode") != mode
+            or settings.get("max_time_s") != max_time_s
+            or list(settings.get("overrides", [])) != list(overrides)):
+        return {}
+    return {entry["trial"]: entry for entry in index.get("trials", [])
+            if (out_dir / entry["file"]).is_file()}
+
+
 def record_force_dataset(
     kind: str,
     trials: int,
@@ -150,8 +169,9 @@ def record_force_dataset(
     overrides: tuple[str, ...] = (),
 ) -> dict:
     """Records ``trials`` seeded trials of ``kind`` into ``out_dir`` (module docstring);
-    ``overrides`` (scenario ``key=value``) apply to every trial. Returns the index (also
-    written to ``out_dir/index.json``)."""
+    ``overrides`` (scenario ``key=value``) apply to every trial. Trials an earlier run
+    with the same settings left in ``out_dir`` are kept, not recorded again. Returns the
+    index (also written to ``out_dir/index.json``)."""
     from craniodrill.diagrams.dataset import run_trial_jobs, split_of_trials
 
     if kind not in ("egg", "mouse"):
@@ -170,9 +190,13 @@ def record_force_dataset(
     # With several workers, one torch thread each (the image network in the loop).
     threads = ("perception.image_threads=1",) if workers > 1 else ()
     extra = (*threads, *overrides)
+    recorded = _recorded_entries(out_dir, kind, mode, max_time_s, overrides)
     jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)
-            for t in range(trials)]
+            for t in range(trials) if recorded.get(t, {}).get("seed") != first_seed + t]
     entries = run_trial_jobs(record_trial, jobs, workers, f"force dataset {kind}", progress)
+    done = {entry["trial"] for entry in entries}
+    entries += [{**entry, "split": splits[t]} for t, entry in recorded.items()
+                if t < trials and t not in done and entry.get("seed") == first_seed + t]
     entries.sort(key=lambda entry: entry["trial"])
     index = {
         "kind": kind,

@@ -135,6 +135,14 @@ def test_record_force_dataset_short_oracle_trial(tmp_path: Path):
     # The force is the sensor's: noise on every axis.
     assert np.all(table[10:, :3].std(axis=0) > 0.0)
 
+    # A longer recording into the same folder, same settings, keeps the trial it has.
+    recorded_at = (tmp_path / entry["file"]).stat().st_mtime_ns
+    longer = record_force_dataset("egg", 2, tmp_path, mode="oracle", max_time_s=20.0,
+                                  workers=1, progress=False)
+    assert [e["seed"] for e in longer["trials"]] == [2000, 2001]
+    assert (tmp_path / entry["file"]).stat().st_mtime_ns == recorded_at
+    assert longer["recorded_with"]["trials"] == 2 and longer["rows"] == 800
+
 
 def test_record_force_dataset_rejects_bad_arguments(tmp_path: Path):
     for kwargs, name in (({"kind": "cat"}, "kind"), ({"trials": 0}, "trials"),
