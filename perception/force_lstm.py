@@ -57,6 +57,15 @@ on this project's 2-core machine under a load of ~5 (2 layers x 32: 1.3 ms; 1 x 
 0.75 ms); two threads are slower (``make_predictor``). The paper's own sizes are in its
 supplementary material, not available here.
 
+Turn-aligned head (``turn_aligned``, on in the shipped weights): the window is exactly
+one turn (L = 320 samples at 20 Hz = the 16 s period) and the drill moves one circle
+point per sample, so the point output k is about (the drill's point one turn later,
+k + 1 samples ahead) is the point the drill was at at window sample k. A plain LSTM
+must carry what it felt there through up to 320 steps into its last state; this head
+instead gives output k the last hidden state (what is happening now), the hidden state
+after sample k and sample k's normalised inputs, through one small MLP shared by the K
+outputs. Same LSTM, same cost per window (the head is K small matrix products).
+
 Checkpoints: ``torch.save({"state_dict", "metadata"})``; ``metadata["format"]`` is
 ``CHECKPOINT_FORMAT``; ``write_accuracy_fit`` adds ``metadata["acc_fit"] = {"a", "b"}``,
 which fusion reads (never the paper's constants).
@@ -94,6 +103,9 @@ class ForceLstmConfig:
     head_hidden: int = 64  # units of the fully connected layer before the output, 1
     z_relative_to_last: bool = True  # feed z - z[last] (module docstring), -
     tolerance: float = 0.05  # accuracy tolerance on completion, 1
+    # Output k also reads the hidden state and inputs at window sample k: where the drill
+    # passed that point one turn ago (module docstring, "turn-aligned head"), -
+    turn_aligned: bool = True
 
 
 @dataclass
@@ -182,7 +194,16 @@ class ForceLstm(nn.Module):
         self.config = config or ForceLstmConfig()
         c = self.config
         self.lstm = nn.LSTM(N_INPUTS, c.hidden, c.layers, batch_first=True)
-        if c.head_hidden > 0:
+        if c.turn_aligned:
+            if c.horizon > c.window:
+                raise ValueError(f"turn_aligned needs horizon <= window, got {c.horizon} > "
+                                 f"{c.window}")
+            # One small head shared by the K outputs: [h_last, h_k, x_k] -> logit k.
+            width = 2 * c.hidden + N_INPUTS
+            self.head = nn.Sequential(
+                nn.Linear(width, c.head_hidden), nn.ReLU(), nn.Linear(c.head_hidden, 1)
+            )
+        elif c.head_hidden > 0:
             self.head = nn.Sequential(
                 nn.Linear(c.hidden, c.head_hidden), nn.ReLU(), nn.Linear(c.head_hidden, c.horizon)
             )
@@ -206,8 +227,14 @@ class ForceLstm(nn.Module):
         return ((x - self.input_mean) / self.input_std).to(torch.float32)
 
     def logits(self, windows: torch.Tensor) -> torch.Tensor:
-        hidden, _ = self.lstm(self.normalise(windows))
-        return self.head(hidden[:, -1])
+        inputs = self.normalise(windows)
+        hidden, _ = self.lstm(inputs)
+        if not self.config.turn_aligned:
+            return self.head(hidden[:, -1])
+        horizon = self.config.horizon
+        last = hidden[:, -1:].expand(-1, horizon, -1)
+        aligned = torch.cat([last, hidden[:, :horizon], inputs[:, :horizon]], dim=-1)
+        return self.head(aligned)[..., 0]
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logits(windows))
@@ -553,7 +580,8 @@ def load_force_lstm(path: str | Path) -> ForceLstm:
     checkpoint = _read_checkpoint(path)
     metadata = checkpoint["metadata"]
     try:
-        model = ForceLstm(ForceLstmConfig(**metadata["config"]))
+        # Checkpoints from before the turn-aligned head have no such key: plain head.
+        model = ForceLstm(ForceLstmConfig(**{"turn_aligned": False, **metadata["config"]}))
         model.load_state_dict(checkpoint["state_dict"])
     except (KeyError, TypeError, RuntimeError) as error:
         raise ValueError(f"{path}: force-LSTM checkpoint does not match ({error})") from None

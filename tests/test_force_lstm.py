@@ -127,7 +127,7 @@ def test_checkpoint_round_trip_and_accuracy_fit(tmp_path: Path):
     assert not loaded.training
     write_accuracy_fit(path, -7.5, 80.25)
     fitted = load_force_lstm(path)
-    assert fitted.metadata["acc_fit"] == {"a": -7.5, "b": 80.25}
+    assert fitted.metadata["acc_fit"] == {"a": -7.5, "b": 80.25, "split": None}
     np.testing.assert_array_equal(predict_batch(fitted, windows), predict_batch(model, windows))
     single = predict(fitted, windows[0])
     assert single.shape == (TINY.horizon,)
@@ -245,3 +245,22 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint(tmp_path: Path):
                                                       threads=1), progress=False,
     )
     assert again["history"] == history
+
+
+def test_turn_aligned_head_reads_sample_k_for_output_k():
+    import torch
+
+    from craniodrill.perception.force_lstm import ForceLstm, ForceLstmConfig
+
+    torch.manual_seed(0)
+    config = ForceLstmConfig(window=6, horizon=3, hidden=4, head_hidden=5)
+    assert config.turn_aligned  # the default for new networks
+    model = ForceLstm(config).eval()
+    windows = torch.randn(2, 6, 7, dtype=torch.float64, requires_grad=True)
+    outputs = model(windows)
+    assert outputs.shape == (2, 3)
+    # Output k sees sample k directly (its inputs feed the head), besides through the LSTM.
+    gradient = torch.autograd.grad(outputs[0, 1], windows)[0][0]
+    assert gradient[1].abs().sum() > 0 and gradient[2:5].abs().sum() > 0
+    with pytest.raises(ValueError, match="horizon <= window"):
+        ForceLstm(ForceLstmConfig(window=2, horizon=3))
