@@ -445,6 +445,9 @@ def _evaluate_force(args: argparse.Namespace) -> int:
         content["acc_fit"] = {"a": result["a"], "b": result["b"], "split": args.split}
         content["force_eval"] = {key: result[key] for key in
                                  ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")}
+        command = " ".join(["craniodrill", *sys.argv[1:]])
+        content["reproduce"] = [c for c in content.get("reproduce", [])
+                                if not c.startswith("craniodrill evaluate force")] + [command]
         card.write_text(json.dumps(content, indent=1, default=str) + "\n")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
