@@ -325,32 +325,29 @@ def _train_force(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     write_accuracy_fit(out, fit["a"], fit["b"], split="val")
     metadata["acc_fit"] = {"a": fit["a"], "b": fit["b"], "split": "val"}
-    card = write_model_card(out, metadata, data, _force_dataset_command(data))
+    card = write_model_card(out, metadata, data, _dataset_command(data, "force"))
     print(json.dumps({"out": str(out), "card": str(card), "val_metrics": metadata["val_metrics"],
                       "acc_fit_val": metadata["acc_fit"],
                       "wall_time_s": metadata["wall_time_s"]}, indent=2, default=str))
     return 0
 
 
-def _force_dataset_command(data: Path) -> str | None:
+def _dataset_command(data: Path, what: str) -> str | None:
+    """The ``craniodrill dataset <what>`` command that recorded ``data``, from its index's
+    ``recorded_with`` (None for a dataset without it)."""
     index = json.loads((data / "index.json").read_text())
     recorded = index.get("recorded_with")
     if not recorded:
         return None
-    return (f"craniodrill dataset force --kind {index['kind']} --trials {recorded['trials']} "
-            f"--first-seed {recorded['first_seed']} --mode {recorded['mode']} "
-            f"--max-time {recorded['max_time_s']} --out {data}"
-            + "".join(f" --set {override}" for override in recorded.get("overrides", [])))
-
-
-def _image_dataset_command(data: Path) -> str | None:
-    index = json.loads((data / "index.json").read_text())
-    recorded = index.get("recorded_with")
-    if not recorded:
-        return None
-    return (f"craniodrill dataset image --kind {index['kind']} --trials {recorded['trials']} "
-            f"--first-seed {recorded['first_seed']} --frame-period {recorded['frame_period_s']} "
-            f"--max-time {recorded['max_time_s']} --out {data}")
+    flags = [("--kind", index["kind"]), ("--trials", recorded["trials"]),
+             ("--first-seed", recorded["first_seed"])]
+    if what == "image":
+        flags.append(("--frame-period", recorded["frame_period_s"]))
+    else:
+        flags.append(("--mode", recorded["mode"]))
+    flags += [("--max-time", recorded["max_time_s"]), ("--out", data)]
+    flags += [("--set", override) for override in recorded.get("overrides", [])]
+    return " ".join([f"craniodrill dataset {what}", *(f"{flag} {value}" for flag, value in flags)])
 
 
 def write_model_card(
@@ -360,7 +357,7 @@ def write_model_card(
     the commands that reproduce it, readable without torch."""
     index = json.loads((data / "index.json").read_text())
     if dataset_command is None:
-        dataset_command = _image_dataset_command(data)
+        dataset_command = _dataset_command(data, "image")
     card = {
         **{key: value for key, value in metadata.items() if key != "history"},
         "final_losses": metadata["history"][-1] if metadata.get("history") else None,

@@ -77,13 +77,17 @@ def _default_image_completion(scenario: Scenario, points_xy: np.ndarray) -> Syst
     return make_image_completion(scenario)
 
 
+def _checkpoint_path(configured: str, name: str, scenario: Scenario) -> Path:
+    """``configured``, or the shipped ``models/<name>_<kind>.pt`` for the specimen kind."""
+    if configured:
+        return Path(configured)
+    return Path(MODELS_DIR) / f"{name}_{scenario.specimen.kind}.pt"
+
+
 def image_weights_path(scenario: Scenario) -> Path:
     """The image network's checkpoint: ``perception.image_weights``, or the shipped
     ``models/image_net_<kind>.pt`` for the specimen kind."""
-    configured = scenario.perception.image_weights
-    if configured:
-        return Path(configured)
-    return Path(MODELS_DIR) / f"image_net_{scenario.specimen.kind}.pt"
+    return _checkpoint_path(scenario.perception.image_weights, "image_net", scenario)
 
 
 def make_image_completion(scenario: Scenario) -> System:
@@ -127,10 +131,7 @@ def make_image_completion(scenario: Scenario) -> System:
 def force_weights_path(scenario: Scenario) -> Path:
     """The force LSTM's checkpoint: ``perception.force_weights``, or the shipped
     ``models/force_lstm_<kind>.pt`` for the specimen kind."""
-    configured = scenario.perception.force_weights
-    if configured:
-        return Path(configured)
-    return Path(MODELS_DIR) / f"force_lstm_{scenario.specimen.kind}.pt"
+    return _checkpoint_path(scenario.perception.force_weights, "force_lstm", scenario)
 
 
 def load_force_network(scenario: Scenario):
