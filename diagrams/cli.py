@@ -265,27 +265,57 @@ def _dataset_force(args: argparse.Namespace) -> int:
     return 0
 
 
-def _force_paths(args: argparse.Namespace) -> tuple[Path, Path]:
+_NETWORK_FILES = {"image": ("dataset_image", "image_net"), "force": ("dataset_force", "force_lstm")}
+
+
+def _network_paths(
+    args: argparse.Namespace, network: str, weights: str | None
+) -> tuple[Path, Path]:
+    """The dataset folder (``--data`` or ``runs/<dataset>_<kind>``) and the checkpoint
+    (``weights`` or ``models/<network>_<kind>.pt``) of an ``image`` or ``force`` command."""
     from craniodrill.models import MODELS_DIR
 
-    data = Path(args.data or f"runs/dataset_force_{args.kind}")
-    return data, Path(args.weights or MODELS_DIR / f"force_lstm_{args.kind}.pt")
+    dataset, checkpoint = _NETWORK_FILES[network]
+    data = Path(args.data or f"runs/{dataset}_{args.kind}")
+    return data, Path(weights or MODELS_DIR / f"{checkpoint}_{args.kind}.pt")
 
 
-def _default_paths(args: argparse.Namespace, weights: str | None) -> tuple[Path, Path]:
-    from craniodrill.models import MODELS_DIR
+def _report_missing(*paths: Path) -> bool:
+    """Prints a one-line error for the first of ``paths`` that is not a file; True then."""
+    for path in paths:
+        if not path.is_file():
+            print(f"craniodrill: {path}: not found", file=sys.stderr)
+            return True
+    return False
 
-    data = Path(args.data or f"runs/dataset_image_{args.kind}")
-    return data, Path(weights or MODELS_DIR / f"image_net_{args.kind}.pt")
+
+def _no_dataset(data: Path, network: str, kind: str) -> bool:
+    """Prints how to record the dataset when ``data`` has none; True then."""
+    if (data / "index.json").is_file():
+        return False
+    print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
+          f"`craniodrill dataset {network} --kind {kind} --out {data}`)", file=sys.stderr)
+    return True
+
+
+def _update_model_card(weights: Path, updates: dict, command_prefix: str) -> None:
+    """Merges ``updates`` into the model card beside ``weights`` (if there is one) and
+    replaces its ``reproduce`` line starting with ``command_prefix`` by this command."""
+    card = weights.with_suffix(".json")
+    if not card.is_file():
+        return
+    content = {**json.loads(card.read_text()), **updates}
+    command = " ".join(["craniodrill", *sys.argv[1:]])
+    content["reproduce"] = [c for c in content.get("reproduce", [])
+                            if not c.startswith(command_prefix)] + [command]
+    card.write_text(json.dumps(content, indent=1, default=str) + "\n")
 
 
 def _train(args: argparse.Namespace) -> int:
     if args.network == "force":
         return _train_force(args)
-    data, out = _default_paths(args, args.out)
-    if not (data / "index.json").is_file():
-        print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
-              f"`craniodrill dataset image --kind {args.kind} --out {data}`)", file=sys.stderr)
+    data, out = _network_paths(args, "image", args.out)
+    if _no_dataset(data, "image", args.kind):
         return EXIT_USAGE
     from craniodrill.perception.image_training import train_image_net
 
@@ -302,10 +332,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _train_force(args: argparse.Namespace) -> int:
-    data, out = _force_paths(args)
-    if not (data / "index.json").is_file():
-        print(f"craniodrill: {data / 'index.json'}: no dataset (record one with "
-              f"`craniodrill dataset force --kind {args.kind} --out {data}`)", file=sys.stderr)
+    data, out = _network_paths(args, "force", args.weights)
+    if _no_dataset(data, "force", args.kind):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
         accuracy_curve,
@@ -373,22 +401,14 @@ def write_model_card(
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    data, weights = _default_paths(args, args.weights)
-    for path in (data / "index.json", weights):
-        if not path.is_file():
-            print(f"craniodrill: {path}: not found", file=sys.stderr)
-            return EXIT_USAGE
+    data, weights = _network_paths(args, "image", args.weights)
+    if _report_missing(data / "index.json", weights):
+        return EXIT_USAGE
     from craniodrill.perception.image_training import calibrate_checkpoint
 
     table = calibrate_checkpoint(weights, data)
-    card = weights.with_suffix(".json")
-    if card.is_file():  # keep the model card in step with the checkpoint
-        content = json.loads(card.read_text())
-        content["bar_calibration"] = table
-        command = " ".join(["craniodrill", *sys.argv[1:]])
-        content["reproduce"] = [c for c in content.get("reproduce", [])
-                                if not c.startswith("craniodrill calibrate")] + [command]
-        card.write_text(json.dumps(content, indent=1, default=str) + "\n")
+    # Keep the model card in step with the checkpoint.
+    _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate")
     print(json.dumps({"weights": str(weights), **table}, indent=1))
     return 0
 
@@ -396,11 +416,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     if args.network == "force":
         return _evaluate_force(args)
-    data, weights = _default_paths(args, args.weights)
-    for path in (data / "index.json", weights):
-        if not path.is_file():
-            print(f"craniodrill: {path}: not found", file=sys.stderr)
-            return EXIT_USAGE
+    data, weights = _network_paths(args, "image", args.weights)
+    if _report_missing(data / "index.json", weights):
+        return EXIT_USAGE
     from craniodrill.perception.image_metrics import evaluate
     from craniodrill.perception.image_training import load_image_net
 
@@ -416,11 +434,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _evaluate_force(args: argparse.Namespace) -> int:
-    data, weights = _force_paths(args)
-    for path in (data / "index.json", weights):
-        if not path.is_file():
-            print(f"craniodrill: {path}: not found", file=sys.stderr)
-            return EXIT_USAGE
+    data, weights = _network_paths(args, "force", args.weights)
+    if _report_missing(data / "index.json", weights):
+        return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
         evaluate_force,
         load_force_lstm,
@@ -436,16 +452,11 @@ def _evaluate_force(args: argparse.Namespace) -> int:
     # The fit fusion reads (w2 = acc(dt) / 100) comes from this evaluation, never the
     # paper's constants.
     write_accuracy_fit(weights, result["a"], result["b"], split=args.split)
-    card = weights.with_suffix(".json")
-    if card.is_file():
-        content = json.loads(card.read_text())
-        content["acc_fit"] = {"a": result["a"], "b": result["b"], "split": args.split}
-        content["force_eval"] = {key: result[key] for key in
-                                 ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")}
-        command = " ".join(["craniodrill", *sys.argv[1:]])
-        content["reproduce"] = [c for c in content.get("reproduce", [])
-                                if not c.startswith("craniodrill evaluate force")] + [command]
-        card.write_text(json.dumps(content, indent=1, default=str) + "\n")
+    _update_model_card(weights, {
+        "acc_fit": {"a": result["a"], "b": result["b"], "split": args.split},
+        "force_eval": {key: result[key] for key in
+                       ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")},
+    }, "craniodrill evaluate force")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"kind": args.kind, **result, "weights": str(weights), "dataset": str(data),

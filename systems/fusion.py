@@ -17,7 +17,12 @@ def upsample_periodic(values: np.ndarray, n: int) -> np.ndarray:
     """Periodic linear interpolation of m evenly spaced values (the first at index 0) to
     n evenly spaced points."""
     values = np.asarray(values, dtype=float)
-    left, right, left_weight, right_weight = _upsampling(len(values), n)
+    return _interpolate(values, _upsampling(len(values), n))
+
+
+def _interpolate(values: np.ndarray, upsampling: tuple) -> np.ndarray:
+    """``values`` at the n points of an ``_upsampling`` plan."""
+    left, right, left_weight, right_weight = upsampling
     return left_weight * values[left] + right_weight * values[right]
 
 
@@ -100,7 +105,7 @@ class Fusion(LeafSystem):
         super().__init__()
         self._n = n
         # The up-sampling from m to n points is fixed: its indices and weights once.
-        self._left, self._right, self._left_weight, self._right_weight = _upsampling(m, n)
+        self._upsampling = _upsampling(m, n)
         self._c_image = self.DeclareVectorInputPort("c_image", m)
         self._use_force = force_window > 0
         if self._use_force:
@@ -113,10 +118,7 @@ class Fusion(LeafSystem):
         self.DeclareStateOutputPort("c", self._state)
 
     def _update(self, context, discrete_state) -> None:
-        c_image = self._c_image.Eval(context)
-        # upsample_periodic(c_image, n) on the precomputed indices and weights.
-        c_image_n = (self._left_weight * c_image[self._left]
-                     + self._right_weight * c_image[self._right])
+        c_image_n = _interpolate(self._c_image.Eval(context), self._upsampling)
         c_force = drill_index = None
         if self._use_force and self._c_force_valid.Eval(context)[0] >= 0.5:
             c_force = self._c_force.Eval(context)
