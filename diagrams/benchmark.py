@@ -48,7 +48,9 @@ def benchmark_oracle_trial(scenario: Scenario) -> dict:
     scenario.simulation.progress = False
     with tempfile.TemporaryDirectory() as folder:
         summary = run_trial(scenario, out_dir=Path(folder))
-        metrics = trial_log_metrics(Path(folder) / SIGNAL_LOG)
+        metrics = trial_log_metrics(
+            Path(folder) / SIGNAL_LOG, time_step=scenario.simulation.time_step
+        )
     return {
         "realtime_factor_oracle_trial": summary["realtime_factor"],
         **{f"oracle_trial_{key}": value for key, value in metrics.items()},

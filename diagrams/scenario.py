@@ -106,9 +106,12 @@ class StationConfig:
 @dc.dataclass
 class SimulationConfig:
     max_time_s: float = 1200.0  # simulated time limit of a trial, s
-    # MultibodyPlant discrete time step, s. 4 ms resolves the 15 Hz servo with ~17 steps a
-    # period (SAP's implicit PD is stable at any gain); 1 ms costs 4x the wall time.
-    time_step: float = 0.004
+    # MultibodyPlant discrete time step, s: the force sensor's 128 Hz sample period, so
+    # that plant, specimen and sensor share one event grid (every extra event time costs
+    # a full pass of Drake's dispatch). SAP's implicit PD is stable at any gain and its
+    # arm reaches a command one step later (``ik.command_lead_s`` cancels that); 4 ms
+    # costs 1.35x the wall time for the same tracking on the plant's own samples.
+    time_step: float = 0.0078125
     progress: bool = True  # show a progress bar on stderr
     log_lcm: bool = True  # write the run's signals as an LCM log next to the summary
 

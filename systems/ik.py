@@ -114,9 +114,10 @@ class IkConfig:
     # base moves towards them, by at most half a period's velocity/acceleration limit.
     command_deviation_tolerance: float = 0.01
     # Targets are taken this much later than the command's time, to cancel a steady servo
-    # latency: the simulated station (1 kHz PD, 15 Hz) lags its command by 3.0 ms, 4.7 um
-    # along the path; set the real servo's on hardware. s.
-    command_lead_s: float = 0.003
+    # latency: the simulated station's discrete arm (SAP's implicit PD with the command's
+    # velocity fed forward) reaches a command exactly one plant step (1/128 s) later,
+    # 12 um along the path; set the real servo's on hardware. s.
+    command_lead_s: float = 0.0078125
     # Accepted constraint violation of osqp's answer, rad | m | axis components (joint
     # positions are then clipped exactly): 1e-5 rad per period is 0.03 % of the
     # acceleration limit and 0.0006 deg of tilt.

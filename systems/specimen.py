@@ -167,9 +167,10 @@ class SpecimenConfig:
     apex_offset_xy: float = 0.3e-3  # largest seeded horizontal offset of the apex, m
     apex_offset_z: float = 0.2e-3  # largest seeded vertical offset of the apex, m
     max_surface_slope_deg: float = 60.0  # steeper surface over the annulus is an error, deg
-    # Rate of the material/force update (``Specimen``), Hz: 125 Hz = every other 4 ms
-    # plant step (no extra event times); the burr moves 12.6 um a step, under a cell.
-    update_hz: float = 125.0
+    # Rate of the material/force update (``Specimen``), Hz: 128 Hz = every plant step and
+    # every force sample (no extra event times); the burr moves 12.3 um a step, under a
+    # cell.
+    update_hz: float = 128.0
     burr_radius: float = 0.25e-3  # radius a of the ball burr, m
     spindle_direction: float = 1.0  # +1: the burr spins about +z of the tip frame; -1: back, 1
     grid_cells_per_point: int = 4  # angular grid cells per circle point, 1

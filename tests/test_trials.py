@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from pydrake.systems.framework import LeafSystem
 
+from craniodrill.diagrams.metrics import target_at_sample_times, trial_log_metrics
 from craniodrill.diagrams.scenario import load_scenario
 from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
 from craniodrill.diagrams.workcell import arm_joint_limits, make_arm_plant
 from craniodrill.hardware.log_reader import read_signal_log
-from craniodrill.systems.supervisor import DRILLING
 
 
 def _assert_limits_held(log, scenario):
@@ -24,14 +24,14 @@ def _assert_limits_held(log, scenario):
     assert np.degrees(tip[:, 3].max()) <= scenario.ik.theta_max_deg
 
 
-def _tracking_rms(log):
-    _, tip = log["tip"]
-    _, target = log["tip_target"]
-    _, status = log["status"]
-    drilling = status[:, 0] == DRILLING
-    drilling[:25] = False  # the first half second: the servo settles onto the path
-    error = np.linalg.norm(tip[drilling, :3] - target[drilling, :3], axis=1)
-    return float(np.sqrt(np.mean(error**2)))
+def test_target_at_sample_times_moves_each_log_time_to_the_step_it_stands_for():
+    # Log at 0, 0.3 and 1.0 s, plant step 0.25 s: the samples stand for 0, 0.5 and 1.0 s
+    # (a step's state holds from the step before), the target interpolated there.
+    times = np.array([0.0, 0.3, 1.0])
+    target = np.array([[0.0, 1.0], [3.0, 1.0], [10.0, 2.0]])
+    moved = target_at_sample_times(times, target, 0.25)
+    np.testing.assert_allclose(moved, [[0.0, 1.0], [5.0, 1.0 + 0.2 / 0.7], [10.0, 2.0]])
+    assert target_at_sample_times(times, target, None) is target
 
 
 @pytest.mark.parametrize(
@@ -47,7 +47,8 @@ def test_oracle_trial_drills_through(tmp_path, overrides):
     assert summary["progress_at_stop"] >= scenario.planner.stop_fraction
     log = read_signal_log(tmp_path / SIGNAL_LOG)
     _assert_limits_held(log, scenario)
-    assert _tracking_rms(log) <= 5e-6
+    metrics = trial_log_metrics(tmp_path / SIGNAL_LOG, scenario.simulation.time_step)
+    assert metrics["tip_tracking_rms_um"] <= 5.0
     assert (tmp_path / "summary.json").is_file()
 
 
