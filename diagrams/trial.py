@@ -130,7 +130,13 @@ def _add_signal_logs(builder, scenario, station, world, controller, log_path):
         "c": controller["fusion"].GetOutputPort("c"),
         "z_points": controller["z_planner"].GetOutputPort("z_points"),
         "c_true": world.specimen.GetOutputPort("completion_true"),
+        # What fusion was given: the image's m points, and the LSTM's K points ahead
+        # of the drill index that predicted them (image_force mode).
+        "c_image": controller["image_completion"].GetOutputPort("c_image"),
     }
+    if "force_completion" in controller.systems:
+        for port in ("c_force", "c_force_valid", "drill_index"):
+            slow[port] = controller["force_completion"].GetOutputPort(port)
     for name, signals, rate in (("signal_logger", fast, FAST_LOG_HZ),
                                 ("profile_logger", slow, SLOW_LOG_HZ)):
         logger = builder.AddNamedSystem(

@@ -11,6 +11,7 @@ from pydrake.systems.analysis import Simulator
 from craniodrill.diagrams.controller import force_weights_path, load_force_network
 from craniodrill.diagrams.scenario import ScenarioError, load_scenario
 from craniodrill.diagrams.trial import build_trial
+from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.perception.force_lstm import (
     CHECKPOINT_FORMAT,
     ForceLstm,
@@ -41,7 +42,7 @@ def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
         "simulation.progress=false", "simulation.max_time_s=17",
     ])
     assert force_weights_path(scenario) == weights
-    trial = build_trial(scenario)
+    trial = build_trial(scenario, log_path=tmp_path / "signals.lcm")
     force_completion, fusion = trial.controller["force_completion"], trial.controller["fusion"]
     simulator = Simulator(trial.diagram)
     root = simulator.get_mutable_context()
@@ -57,6 +58,15 @@ def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
     assert 0 <= index < scenario.planner.n and index == int(index)
     # w2 from the checkpoint's acc_fit: output k weighted by acc(k / f) / 100.
     np.testing.assert_allclose(fusion._w2, force_weights(80, 20.0, -8.0, 80.0))
+    # The log carries what fusion was given, at 2 Hz from t = 0.
+    trial.log.close()
+    log = read_signal_log(tmp_path / "signals.lcm")
+    samples = 34  # 0, 0.5, ..., 16.5 s
+    assert log["c_image"][1].shape == (samples, scenario.planner.m)
+    assert log["c_force"][1].shape == (samples, 80)
+    np.testing.assert_array_equal(log["c_force"][1][-1], c_force)
+    assert log["c_force_valid"][1][-1, 0] == 1.0 and log["c_force_valid"][1][0, 0] == 0.0
+    assert log["drill_index"][1][-1, 0] == index
 
 
 def test_image_force_needs_a_fitted_checkpoint(tmp_path: Path):
