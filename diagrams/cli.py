@@ -147,6 +147,23 @@ def _make_parser() -> argparse.ArgumentParser:
     evaluate_force.add_argument("--split", default="test", choices=("train", "val", "test"))
     evaluate_force.add_argument("--out", metavar="DIR", required=True)
 
+    evaluate_perception = evaluate_kinds.add_parser(
+        "perception", help="the paper's Table II: image only vs image + force, MAPE at each "
+        "blur level and FPS, on held-out closed-loop trials (perception_eval.json, .md)"
+    )
+    evaluate_perception.add_argument("--kind", choices=("egg", "mouse"), required=True)
+    evaluate_perception.add_argument("--trials", type=int, default=2,
+                                     help="held-out trials per blur level")
+    evaluate_perception.add_argument("--first-seed", type=int, default=9000)
+    evaluate_perception.add_argument("--kernels", type=int, nargs="+", default=[0, 3, 5, 7],
+                                     help="Gaussian blur kernels (0: the original frames)")
+    evaluate_perception.add_argument("--workers", type=int, default=2,
+                                     help="parallel trial processes")
+    evaluate_perception.add_argument("--set", dest="overrides", metavar="KEY=VALUE",
+                                     action="append", default=[],
+                                     help="scenario override applied to every trial")
+    evaluate_perception.add_argument("--out", metavar="DIR", required=True)
+
     scenario = commands.add_parser("scenario", help="print the embedded default scenario")
     scenario.add_argument("--check", metavar="FILE",
                           help="validate FILE instead and print the merged scenario")
@@ -416,6 +433,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     if args.network == "force":
         return _evaluate_force(args)
+    if args.network == "perception":
+        return _evaluate_perception(args)
     data, weights = _network_paths(args, "image", args.weights)
     if _report_missing(data / "index.json", weights):
         return EXIT_USAGE
@@ -467,6 +486,30 @@ def _evaluate_force(args: argparse.Namespace) -> int:
                         f"acc(0) = {result['acc_at_0']:.1f} %")
     print(json.dumps({key: value for key, value in result.items() if key not in
                       ("acc_curve", "dt_s")}, indent=2))
+    return 0
+
+
+def _evaluate_perception(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.controller import (
+        force_weights_path,
+        image_weights_path,
+        load_force_network,
+    )
+    from craniodrill.diagrams.perception_eval import evaluate_perception
+
+    # One-line errors (a bad key, a missing network) before any trial process starts.
+    scenario = load_scenario(overrides=[f"specimen.kind={args.kind}", *args.overrides])
+    if _report_missing(image_weights_path(scenario), force_weights_path(scenario)):
+        return EXIT_USAGE
+    lstm_hz = load_force_network(scenario).config.rate_hz
+    report = evaluate_perception(
+        args.kind, Path(args.out), trials=args.trials, first_seed=args.first_seed,
+        kernels=args.kernels, overrides=args.overrides, workers=args.workers,
+        lstm_ticks_per_frame=lstm_hz / scenario.perception.camera.rate_hz,
+    )
+    print((Path(args.out) / "perception_eval.md").read_text(), end="")
+    print(json.dumps({key: report[key] for key in ("kind", "image_only", "image_force",
+                                                   "fusion_lowers_mape_everywhere")}, indent=2))
     return 0
 
 

@@ -98,6 +98,11 @@ def make_image_completion(scenario: Scenario) -> System:
             f"perception.image_weights: no checkpoint at {path} (train one with "
             f"`craniodrill train image --kind {scenario.specimen.kind}`)"
         )
+    blur_kernel = scenario.perception.image_test_blur
+    if blur_kernel < 0 or (blur_kernel and blur_kernel % 2 == 0):
+        raise ScenarioError(
+            f"perception.image_test_blur: a Gaussian kernel is 0 (off) or odd, got {blur_kernel}"
+        )
     from craniodrill.perception.image_net import predict
     from craniodrill.perception.image_training import load_image_net
     from craniodrill.systems.image_completion import ImageCompletion, Pinhole
@@ -125,6 +130,7 @@ def make_image_completion(scenario: Scenario) -> System:
         smoothing_time_constant=scenario.perception.image_bar_time_constant,
         calibration=model.metadata.get("bar_calibration"),
         gain=scenario.perception.image_completion_gain,
+        test_blur_kernel=scenario.perception.image_test_blur,
     )
 
 

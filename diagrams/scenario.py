@@ -51,6 +51,9 @@ class PerceptionConfig:
     # Image mode: factor on each calibrated bar reading (capped at 1). Above 1 it trades
     # an earlier stop for less pressing on points that are through but read below 1.
     image_completion_gain: float = 1.1
+    # Image modes, evaluation only: blur each frame with a k x k Gaussian before the
+    # network (the paper's robustness test, `evaluate perception`; 0: off), px.
+    image_test_blur: int = 0
     # Points of the circle closer than this (xy) to the drill tip are hidden under the
     # drill in the camera's view, m.
     occlusion_radius: float = 0.002

@@ -233,5 +233,17 @@ def _simulate(
         "completion_mean": truth["completion_mean"],
         "completion_min": truth["completion_min"],
         "membrane_ruptured": bool(truth["membrane_ruptured"]),
+        **_perception_timings(trial),
         "note": "simulated: measures the software against its own specimen model",
     }
+
+
+def _perception_timings(trial: TrialDiagram) -> dict:
+    """Median wall time of the networks' updates in this run (``image_completion_ms``,
+    ``force_completion_ms``), for the blocks that time themselves."""
+    timings = {}
+    for name in ("image_completion", "force_completion"):
+        seconds = getattr(trial.controller.systems.get(name), "update_seconds", None)
+        if seconds:
+            timings[f"{name}_ms"] = 1e3 * float(np.median(seconds))
+    return timings

@@ -48,6 +48,7 @@ from craniodrill.perception.bar_calibration import (
     bar_patch_polar,
     read_progress_bar,
 )
+from craniodrill.perception.image_metrics import blur
 from craniodrill.systems.oracle_completion import progress_bar_indices
 
 
@@ -145,7 +146,9 @@ class ImageCompletion(LeafSystem):
     ``smoothing_time_constant`` (s) the readings' low-pass filter (module docstring);
     ``calibration`` the checkpoint's reading → completion table
     (``perception.bar_calibration``; None: readings used as they are); ``gain`` a factor
-    on the calibrated reading (capped at 1).
+    on the calibrated reading (capped at 1); ``test_blur_kernel`` k > 0 blurs each frame
+    with a k x k Gaussian (``perception.image_metrics.blur``) before the network, the
+    robustness test of the paper's Tables I and II (not part of the timed update).
     """
 
     def __init__(
@@ -166,6 +169,7 @@ class ImageCompletion(LeafSystem):
         groove_half_width: float = 0.15e-3,
         radial_samples: int = 7,
         angular_samples: int = 3,
+        test_blur_kernel: int = 0,
     ):
         super().__init__()
         progress_bar_indices(n, m)  # n must be a multiple of m
@@ -181,6 +185,7 @@ class ImageCompletion(LeafSystem):
         self._occlusion_radius = float(occlusion_radius)
         self._calibration = calibration
         self._gain = float(gain)
+        self._test_blur_kernel = int(test_blur_kernel)
         # Filter weight per frame of a first-order lag with this time constant.
         self._filter_weight = (
             1.0 - np.exp(-1.0 / (rate_hz * smoothing_time_constant))
@@ -226,6 +231,8 @@ class ImageCompletion(LeafSystem):
         frame = self._rgb.Eval(context)
         if not frame.any():  # the camera has not rendered yet
             return EventStatus.DidNothing()
+        if self._test_blur_kernel:  # the robustness test's perturbation: not timed
+            frame = blur(frame, self._test_blur_kernel)
         start = time.perf_counter()
         prediction = self._predict(frame)
         tip = self._tip_pose.Eval(context).translation()

@@ -1,5 +1,6 @@
 """The image_completion block: projection, progress-bar reading, occlusion, the system."""
 
+import cv2
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -64,10 +65,11 @@ def test_bar_holds_hidden_points_and_never_decreases():
     np.testing.assert_array_equal(update_bar(previous, reading, hidden), [0.4, 0.5, 0.9])
 
 
-def _system(predict):
+def _system(predict, **options):
     builder = DiagramBuilder()
     block = builder.AddSystem(ImageCompletion(
         predict, PINHOLE, (640, 480), np.zeros(2), 0.008, 0.1, n=320, m=M, rate_hz=10.0,
+        **options,
     ))
     builder.ExportInput(block.GetInputPort("rgb_image"), "rgb_image")
     builder.ExportInput(block.GetInputPort("tip_pose"), "tip_pose")
@@ -122,6 +124,20 @@ def test_black_frame_before_the_camera_renders_is_skipped():
     simulator.AdvanceTo(0.15)
     assert not called
     assert np.all(diagram.GetOutputPort("c_image").Eval(context) == 0.0)
+
+
+def test_test_blur_reaches_the_network_as_a_gaussian_of_the_frame():
+    seen = []
+    diagram = _system(lambda frame: seen.append(frame.copy()) or Prediction(
+        None, 0.1, np.zeros((480, 640), np.float32), np.zeros((480, 640), bool)),
+        test_blur_kernel=5)
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    diagram.GetInputPort("rgb_image").FixValue(context, frame)
+    diagram.GetInputPort("tip_pose").FixValue(context, RigidTransform())
+    simulator.AdvanceTo(0.05)
+    np.testing.assert_array_equal(seen[0], cv2.GaussianBlur(frame, (5, 5), 0))
 
 
 def test_filtered_bar_creeps_less_above_a_constant_truth_than_raw_readings():
