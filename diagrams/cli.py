@@ -118,6 +118,8 @@ def _make_parser() -> argparse.ArgumentParser:
     _add_force_lstm_arguments(train_force, weights_flag="--out")
     train_force.add_argument("--steps", type=int, default=4000)
     train_force.add_argument("--seed", type=int, default=0)
+    train_force.add_argument("--top-weight", type=float, default=0.0,
+                             help="loss weight 1 + W * target: stress high completion")
     train_force.add_argument("--time-limit", type=float, default=1500.0,
                              help="stop training after this many seconds (default 25 min)")
 
@@ -353,6 +355,7 @@ def _train_force(args: argparse.Namespace) -> int:
     if _no_dataset(data, "force", args.kind):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
+        ForceTrainingConfig,
         accuracy_curve,
         load_force_lstm,
         train_force_lstm,
@@ -361,7 +364,8 @@ def _train_force(args: argparse.Namespace) -> int:
 
     try:
         metadata = train_force_lstm(data, out, steps=args.steps, seed=args.seed,
-                                    time_limit_s=args.time_limit)
+                                    time_limit_s=args.time_limit,
+                                    train_config=ForceTrainingConfig(top_weight=args.top_weight))
         # A first fit of acc(dt) on the val split, so the weights work in fusion at once;
         # `evaluate force` replaces it with the held-out test split's.
         fit = accuracy_curve(load_force_lstm(out), data, split="val")

@@ -114,6 +114,9 @@ class ForceTrainingConfig:
     weight_decay: float = 1e-4  # AdamW weight decay, 1
     warmup_fraction: float = 0.03  # linear warm-up share of the steps, 1
     huber_beta: float = 0.05  # smooth-L1 transition (= the accuracy tolerance), 1
+    # Loss weight 1 + top_weight * target: more weight where the target completion is
+    # high (the few windows near cut-through, which fusion needs most). 0: plain, 1
+    top_weight: float = 0.0
     stride_val: int = 4  # window stride on the val split, samples
     val_windows: int = 2048  # most val windows used for model selection, 1
     eval_every: int = 200  # steps between val evaluations (best kept), steps
@@ -402,16 +405,26 @@ def learning_rate_factor(progress: float, warmup_fraction: float) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min((progress - warmup_fraction) / span, 1.0)))
 
 
-def force_loss(model: ForceLstm, inputs: torch.Tensor, targets: torch.Tensor, beta: float):
+def force_loss(
+    model: ForceLstm, inputs: torch.Tensor, targets: torch.Tensor, beta: float,
+    top_weight: float = 0.0,
+):
     """Smooth L1 between prediction and target: L1-like beyond the accuracy tolerance,
-    which is what acc(Δt) counts."""
-    return F.smooth_l1_loss(model(inputs), targets, beta=beta)
+    which is what acc(Δt) counts; weighted by 1 + top_weight * target."""
+    if not top_weight:
+        return F.smooth_l1_loss(model(inputs), targets, beta=beta)
+    loss = F.smooth_l1_loss(model(inputs), targets, beta=beta, reduction="none")
+    return ((1.0 + top_weight * targets) * loss).mean()
 
 
-def val_metrics(model: ForceLstm, inputs: np.ndarray, targets: np.ndarray, beta: float) -> dict:
+def val_metrics(
+    model: ForceLstm, inputs: np.ndarray, targets: np.ndarray, beta: float,
+    top_weight: float = 0.0,
+) -> dict:
     predicted = predict_batch(model, inputs)
     error = np.abs(predicted - targets)
-    loss = np.where(error < beta, 0.5 * error**2 / beta, error - 0.5 * beta).mean()
+    loss = (np.where(error < beta, 0.5 * error**2 / beta, error - 0.5 * beta)
+            * (1.0 + top_weight * targets)).mean()
     acc = accuracy_of_predictions(predicted, targets, model.config.tolerance)
     return {"loss": float(loss), "mae": float(error.mean()), "acc_at_0": float(acc[0]),
             "acc_mean": float(acc.mean()), "n_windows": int(len(inputs))}
@@ -442,6 +455,9 @@ def train_force_lstm(
     start = time.perf_counter()
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(train_config.threads)
+    # Gradients that travel back through hundreds of LSTM steps from a fresh network
+    # decay into denormal floats, which x86 computes ~5x slower: flush them to zero.
+    torch.set_flush_denormal(True)
     try:
         torch.manual_seed(seed)
         index = read_index(dataset_dir)
@@ -470,7 +486,8 @@ def train_force_lstm(
             if not len(val_inputs):
                 return
             model.eval()
-            metrics = val_metrics(model, val_inputs, val_targets, train_config.huber_beta)
+            metrics = val_metrics(model, val_inputs, val_targets, train_config.huber_beta,
+                                  train_config.top_weight)
             model.train()
             if metrics["loss"] < best["loss"]:
                 best.update(loss=metrics["loss"], step=step, metrics=metrics,
@@ -493,7 +510,7 @@ def train_force_lstm(
             inputs, targets = sampler.sample(batch_size)
             loss = force_loss(model, torch.as_tensor(inputs),
                               torch.as_tensor(targets, dtype=torch.float32),
-                              train_config.huber_beta)
+                              train_config.huber_beta, train_config.top_weight)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
@@ -550,6 +567,7 @@ def train_force_lstm(
         return metadata
     finally:
         torch.set_num_threads(previous_threads)
+        torch.set_flush_denormal(False)
 
 
 def save_checkpoint(model: ForceLstm, path: str | Path, metadata: dict) -> None:
@@ -639,12 +657,38 @@ def accuracy_curve(
     inputs, targets = split_windows(dataset_dir, split, model.config, stride)
     if len(inputs) == 0:
         raise ValueError(f"{Path(dataset_dir) / INDEX}: no window in split {split!r}")
-    acc = accuracy_of_predictions(predict_batch(model, inputs), targets, tolerance)
+    predicted = predict_batch(model, inputs)
+    acc = accuracy_of_predictions(predicted, targets, tolerance)
     dt = horizon_times(model.config.horizon, model.config.rate_hz)
     a, b = fit_accuracy_line(dt, acc)
     return {"acc_curve": [float(v) for v in acc], "dt_s": [float(v) for v in dt],
             "acc_at_0": float(acc[0]), "a": a, "b": b, "n_windows": int(len(inputs)),
-            "tolerance": float(tolerance), "split": split}
+            "tolerance": float(tolerance), "split": split,
+            "by_completion": errors_by_completion(predicted, targets, tolerance)}
+
+
+COMPLETION_BINS = (0.0, 0.3, 0.6, 0.9, 1.0)
+
+
+def errors_by_completion(
+    predicted: np.ndarray, targets: np.ndarray, tolerance: float,
+    edges: tuple[float, ...] = COMPLETION_BINS,
+) -> list[dict]:
+    """Error of all outputs by true completion bin [lo, hi) (the last bin closed): the
+    share of targets there, MAE, mean signed error (bias) and accuracy within
+    ``tolerance`` (%). Fusion cares most about the top bin: points that are through."""
+    predicted, targets = np.asarray(predicted).ravel(), np.asarray(targets).ravel()
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = (targets >= lo) & ((targets < hi) | (hi == edges[-1]) & (targets <= hi))
+        error = predicted[inside] - targets[inside]
+        rows.append({
+            "lo": lo, "hi": hi, "share": float(inside.mean()) if targets.size else 0.0,
+            "mae": float(np.abs(error).mean()) if error.size else None,
+            "bias": float(error.mean()) if error.size else None,
+            "acc": float(100.0 * np.mean(np.abs(error) <= tolerance)) if error.size else None,
+        })
+    return rows
 
 
 def evaluate_force(

@@ -15,6 +15,8 @@ from craniodrill.perception.force_lstm import (
     accuracy_curve,
     accuracy_of_predictions,
     cut_windows,
+    errors_by_completion,
+    force_loss,
     evaluate_force,
     fit_accuracy_line,
     horizon_times,
@@ -264,3 +266,34 @@ def test_turn_aligned_head_reads_sample_k_for_output_k():
     assert gradient[1].abs().sum() > 0 and gradient[2:5].abs().sum() > 0
     with pytest.raises(ValueError, match="horizon <= window"):
         ForceLstm(ForceLstmConfig(window=2, horizon=3))
+
+
+def test_errors_by_completion_bins_by_the_truth():
+    targets = np.array([[0.1, 0.2, 0.5], [0.95, 1.0, 0.7]])
+    predicted = np.array([[0.1, 0.3, 0.5], [0.8, 0.9, 0.72]])
+    rows = errors_by_completion(predicted, targets, 0.05)
+    assert [(r["lo"], r["hi"]) for r in rows] == [(0.0, 0.3), (0.3, 0.6), (0.6, 0.9),
+                                                  (0.9, 1.0)]
+    np.testing.assert_allclose([r["share"] for r in rows], [2 / 6, 1 / 6, 1 / 6, 2 / 6])
+    np.testing.assert_allclose(rows[0]["bias"], 0.05)
+    np.testing.assert_allclose(rows[0]["acc"], 50.0)
+    np.testing.assert_allclose(rows[2]["mae"], 0.02)
+    # The top bin is closed: 1.0 is in it.
+    np.testing.assert_allclose([rows[3]["mae"], rows[3]["bias"], rows[3]["acc"]],
+                               [0.125, -0.125, 0.0])
+
+
+def test_force_loss_weights_high_targets_by_top_weight():
+    torch.manual_seed(0)
+    model = ForceLstm(ForceLstmConfig())
+    model.set_normalisation(np.zeros(7), np.ones(7))
+    inputs = torch.randn(3, 320, 7)
+    targets = torch.rand(3, 80)
+    with torch.no_grad():
+        plain = torch.nn.functional.smooth_l1_loss(model(inputs), targets, beta=0.05,
+                                                   reduction="none")
+        weighted = force_loss(model, inputs, targets, 0.05, top_weight=2.0)
+        np.testing.assert_allclose(float(weighted), float(((1 + 2 * targets) * plain).mean()),
+                                   rtol=1e-6)
+        np.testing.assert_allclose(float(force_loss(model, inputs, targets, 0.05)),
+                                   float(plain.mean()), rtol=1e-6)
