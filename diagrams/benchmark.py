@@ -5,6 +5,12 @@ Figures (keys of ``benchmark.json``):
 - ``realtime_factor_oracle_trial``: simulated / wall time of a full oracle-mode egg trial
   on the default scenario (the whole diagram, logging included); ``oracle_trial_*``: its
   outcome, tip tracking of the servoed arm and largest tool-axis angle, from its log.
+- ``realtime_factor_station_alone``: the peer of the trial figure, measured in the same
+  run: the simulated station alone (plant, servo, tool pose; the home command held) for
+  ``STATION_PEER_S`` simulated seconds. This machine's speed for Drake's plant step
+  varies by up to 2x from hour to hour; ``oracle_trial_cost_in_station_steps`` (station
+  alone / trial real-time factors: how many times the station's own cost the whole
+  trial costs) does not.
 - ``realtime_factor_image_trial``: the same trial with ``perception.mode: image`` (the
   camera renders 640×480 frames at 10 Hz and the shipped network reads every one);
   ``camera_ms_per_frame_median`` / ``_p99``: the simulated microscope's render time per
@@ -41,6 +47,32 @@ def machine() -> dict:
     }
 
 
+STATION_PEER_S = 30.0  # simulated seconds of the station-alone peer
+
+
+def benchmark_station_alone(scenario: Scenario) -> float:
+    """Real-time factor of the simulated station alone, home command held."""
+    import time
+
+    from pydrake.systems.analysis import Simulator
+
+    from craniodrill.diagrams.station import home_posture, make_station
+
+    station = make_station(scenario)
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("arm.position_commanded").FixValue(context, home_posture(scenario))
+    # The tool pose is evaluated every step in a trial (the specimen reads it).
+    tool_pose = station.GetOutputPort("arm.tool_pose")
+    simulator.Initialize()
+    start = time.perf_counter()
+    step = scenario.simulation.time_step
+    for k in range(1, round(STATION_PEER_S / step) + 1):
+        simulator.AdvanceTo(k * step)
+        tool_pose.Eval(context)
+    return STATION_PEER_S / (time.perf_counter() - start)
+
+
 def benchmark_oracle_trial(scenario: Scenario) -> dict:
     from craniodrill.diagrams.metrics import trial_log_metrics
     from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
@@ -51,8 +83,11 @@ def benchmark_oracle_trial(scenario: Scenario) -> dict:
         metrics = trial_log_metrics(
             Path(folder) / SIGNAL_LOG, time_step=scenario.simulation.time_step
         )
+    station_alone = benchmark_station_alone(scenario)
     return {
         "realtime_factor_oracle_trial": summary["realtime_factor"],
+        "realtime_factor_station_alone": station_alone,
+        "oracle_trial_cost_in_station_steps": station_alone / summary["realtime_factor"],
         **{f"oracle_trial_{key}": value for key, value in metrics.items()},
         "oracle_trial_outcome": summary["outcome"],
         "oracle_trial_simulated_s": summary["simulated_time_s"],

@@ -109,3 +109,10 @@ def test_home_puts_the_tip_above_the_centre_with_the_tool_vertical(station_and_s
     limits = arm_joint_limits(plant)
     margin = np.minimum(q_home - limits.lower, limits.upper - q_home) / limits.span
     assert np.all(margin >= 0.10)
+
+
+def test_station_alone_peer_of_the_benchmark_runs_faster_than_real_time():
+    from craniodrill.diagrams.benchmark import benchmark_station_alone
+
+    factor = benchmark_station_alone(load_scenario())
+    assert np.isfinite(factor) and factor > 1.0
