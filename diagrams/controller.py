@@ -185,6 +185,7 @@ def make_fusion(scenario: Scenario, force_model=None) -> System:
     return Fusion(
         planner.n, planner.m, planner.rate_hz, force_window=config.horizon,
         force_weights_k=force_weights(config.horizon, config.rate_hz, fit["a"], fit["b"]),
+        memory_s=scenario.perception.fusion_memory_s,
     )
 
 

@@ -62,6 +62,9 @@ class PerceptionConfig:
     force_weights: str = ""
     # Torch threads of the force LSTM in the loop (one is faster than two for its size).
     force_threads: int = 1
+    # image_force: time constant of the force's per-point correction of the image,
+    # carried between passes (systems/fusion.py); 0: the paper's rule, no memory. s
+    fusion_memory_s: float = 0.0
 
 
 @dc.dataclass

@@ -7,6 +7,15 @@ at the K indices ahead of the drill's current index, with weights
 ``w2 = acc(k / f) / 100`` there (acc from the force network's own evaluation, read from
 its weights' metadata) and 0 elsewhere; ``w1 = 1 - w2``. The result is clipped to
 [0, 1] and never decreases over time.
+
+That running maximum has a consequence: a point is in the force window a quarter of the
+time, and outside it c is the image's reading, so c can never fall below the image. The
+force can lift an image that reads low but never correct one that reads high, and the
+maximum also keeps the highest of the ~80 noisy predictions a point sees a pass. With
+``memory_s`` > 0 the block uses ``fuse_with_memory`` instead: each point keeps the
+force's correction of the image (smoothed with that time constant) between passes, and
+c is the running maximum of image + correction (``perception.fusion_memory_s``; 0, the
+default, is the paper's rule as above).
 """
 
 import numpy as np
@@ -67,6 +76,35 @@ def fuse(
     return np.minimum(np.maximum(c, 0.0), 1.0)
 
 
+def fuse_with_memory(
+    c_image_n: np.ndarray,
+    c_force: np.ndarray | None,
+    drill_index: int,
+    w2_force: np.ndarray | None,
+    correction: np.ndarray,
+    blend: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fusion that remembers what the force said: (estimate, new correction).
+
+    Each point keeps a correction of the image: where force predictions apply (the K
+    indices after ``drill_index``), it moves by ``blend`` (0, 1] towards the paper's
+    mixture minus the image, w2 (c_force - c_image); elsewhere it stays. The estimate is
+    c_image + correction, clipped to [0, 1]. With ``blend`` 1 and inside the window this
+    is ``fuse``; points no prediction ever reached have no correction, so there it is
+    c_image. The running maximum over such estimates stays close to the truth where
+    ``fuse``'s does not: outside the window ``fuse`` returns the raw image, so c could
+    never fall below it (module docstring)."""
+    correction = np.array(correction, dtype=float)
+    c_image_n = np.asarray(c_image_n, dtype=float)
+    if c_force is not None and len(c_force):
+        n = len(c_image_n)
+        indices = (drill_index + 1 + np.arange(len(c_force))) % n
+        target = np.asarray(w2_force) * (np.asarray(c_force) - c_image_n[indices])
+        correction[indices] += blend * (target - correction[indices])
+    estimate = c_image_n + correction
+    return np.minimum(np.maximum(estimate, 0.0), 1.0), correction
+
+
 def drill_index_of(tip_xy: np.ndarray, center: np.ndarray, n: int) -> int:
     """The trajectory point nearest to the drill (by angle about the circle centre)."""
     phi = np.arctan2(tip_xy[1] - center[1], tip_xy[0] - center[0])
@@ -91,7 +129,8 @@ class Fusion(LeafSystem):
     is below 0.5 (the force network has no full window yet) c is image-only.
     ``drill_index``: 1, the trajectory index under the drill when ``c_force`` was made.
     ``c``: n, in [0, 1], never decreasing; updated
-    periodically at ``rate_hz``.
+    periodically at ``rate_hz``. ``memory_s`` (s): 0 for the paper's rule, > 0 for the
+    correction carried between passes (module docstring).
     """
 
     def __init__(
@@ -101,9 +140,13 @@ class Fusion(LeafSystem):
         rate_hz: float,
         force_window: int = 0,
         force_weights_k: np.ndarray | None = None,
+        memory_s: float = 0.0,
     ):
         super().__init__()
         self._n = n
+        # memory_s > 0: ``fuse_with_memory``, the correction following the mixture with
+        # this time constant; 0: ``fuse`` (the paper's mixture, no memory).
+        self._blend = 1.0 - np.exp(-1.0 / (rate_hz * memory_s)) if memory_s > 0 else 0.0
         # The up-sampling from m to n points is fixed: its indices and weights once.
         self._upsampling = _upsampling(m, n)
         self._c_image = self.DeclareVectorInputPort("c_image", m)
@@ -114,6 +157,7 @@ class Fusion(LeafSystem):
             self._drill_index = self.DeclareVectorInputPort("drill_index", 1)
             self._w2 = np.asarray(force_weights_k, dtype=float)
         self._state = self.DeclareDiscreteState(n)
+        self._correction = self.DeclareDiscreteState(n) if self._blend > 0 else None
         self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._update)
         self.DeclareStateOutputPort("c", self._state)
 
@@ -123,6 +167,16 @@ class Fusion(LeafSystem):
         if self._use_force and self._c_force_valid.Eval(context)[0] >= 0.5:
             c_force = self._c_force.Eval(context)
             drill_index = int(self._drill_index.Eval(context)[0])
-        fused = fuse(c_image_n, c_force, drill_index or 0, self._w2 if self._use_force else None)
-        previous = context.get_discrete_state_vector().value()
-        discrete_state.get_mutable_vector().SetFromVector(np.maximum(previous, fused))
+        w2 = self._w2 if self._use_force else None
+        if self._correction is None:
+            fused = fuse(c_image_n, c_force, drill_index or 0, w2)
+        else:
+            fused, correction = fuse_with_memory(
+                c_image_n, c_force, drill_index or 0, w2,
+                context.get_discrete_state(self._correction).value(), self._blend,
+            )
+            discrete_state.get_mutable_vector(self._correction).SetFromVector(correction)
+        previous = context.get_discrete_state(self._state).value()
+        discrete_state.get_mutable_vector(self._state).SetFromVector(
+            np.maximum(previous, fused)
+        )

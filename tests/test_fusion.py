@@ -10,6 +10,7 @@ from craniodrill.systems.fusion import (
     drill_index_of,
     force_weights,
     fuse,
+    fuse_with_memory,
     upsample_periodic,
 )
 
@@ -109,4 +110,59 @@ def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(tick
         expected = np.maximum(previous, np.clip(expected, 0.0, 1.0))
         np.testing.assert_allclose(c, expected, atol=1e-12)
         assert np.all(c >= previous) and np.all((c >= 0) & (c <= 1))
+        previous = c.copy()
+
+
+def test_fuse_with_memory_matches_fuse_in_the_window_and_keeps_the_correction_after():
+    c_image = np.linspace(0.1, 0.8, 8)
+    w2 = np.array([0.9, 0.8])
+    c_force = np.array([0.3, 1.0])
+    # Blend 1, drill at 2: points 3 and 4 get the paper's mixture, the rest the image.
+    estimate, correction = fuse_with_memory(c_image, c_force, 2, w2, np.zeros(8), 1.0)
+    np.testing.assert_allclose(estimate, fuse(c_image, c_force, 2, w2))
+    np.testing.assert_allclose(correction[[3, 4]], w2 * (c_force - c_image[[3, 4]]))
+    # Later, no prediction: the correction stays where it was made, and the image's
+    # increments carry on from it.
+    later = c_image + 0.05
+    estimate, kept = fuse_with_memory(later, None, 0, None, correction, 1.0)
+    np.testing.assert_array_equal(kept, correction)
+    np.testing.assert_allclose(estimate, np.clip(later + correction, 0, 1))
+    # A blend below 1 moves the correction that fraction of the way.
+    _, half = fuse_with_memory(c_image, c_force, 2, w2, np.zeros(8), 0.5)
+    np.testing.assert_allclose(half, 0.5 * correction)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    ticks=st.lists(
+        st.tuples(
+            st.lists(st.floats(0, 1), min_size=4, max_size=4),  # c_image
+            st.lists(st.floats(-0.2, 1.2), min_size=3, max_size=3),  # c_force
+            st.booleans(),  # c_force_valid
+            st.integers(0, 15),  # drill_index
+        ),
+        min_size=1, max_size=6,
+    )
+)
+def test_fusion_with_memory_in_range_monotone_and_image_where_force_never_came(ticks):
+    w2 = force_weights(3, 20.0, a=-100.0, b=90.0)
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2,
+                    memory_s=0.3)
+    context = fusion.CreateDefaultContext()
+    simulator = Simulator(fusion, context)
+    ports = {name: fusion.GetInputPort(name)
+             for name in ("c_image", "c_force", "c_force_valid", "drill_index")}
+    previous, reached = np.zeros(16), np.zeros(16, bool)
+    for k, (c_image, c_force, valid, index) in enumerate(ticks):
+        ports["c_image"].FixValue(context, c_image)
+        ports["c_force"].FixValue(context, c_force)
+        ports["c_force_valid"].FixValue(context, [1.0 if valid else 0.0])
+        ports["drill_index"].FixValue(context, [float(index)])
+        simulator.AdvanceTo(0.1 * k + 0.05)
+        if valid:
+            reached[(index + 1 + np.arange(3)) % 16] = True
+        c = fusion.GetOutputPort("c").Eval(context)
+        assert np.all(c >= previous) and np.all((c >= 0) & (c <= 1))
+        image_max = np.maximum(previous, upsample_periodic(np.array(c_image), 16))
+        np.testing.assert_allclose(c[~reached], image_max[~reached], atol=1e-12)
         previous = c.copy()
