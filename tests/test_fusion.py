@@ -76,33 +76,42 @@ def test_fusion_system_output_never_decreases(frames):
         previous = c.copy()
 
 
-@settings(max_examples=25, deadline=None)
-@given(
-    ticks=st.lists(
-        st.tuples(
-            st.lists(st.floats(0, 1), min_size=4, max_size=4),  # c_image
-            st.lists(st.floats(-0.2, 1.2), min_size=3, max_size=3),  # c_force
-            st.booleans(),  # c_force_valid
-            st.integers(0, 15),  # drill_index
-        ),
-        min_size=1, max_size=5,
-    )
+# Ticks of a 16-point fusion with 3 force outputs: (c_image, c_force, valid, index).
+FORCE_TICKS = st.lists(
+    st.tuples(
+        st.lists(st.floats(0, 1), min_size=4, max_size=4),  # c_image
+        st.lists(st.floats(-0.2, 1.2), min_size=3, max_size=3),  # c_force
+        st.booleans(),  # c_force_valid
+        st.integers(0, 15),  # drill_index
+    ),
+    min_size=1, max_size=6,
 )
-def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(ticks):
-    w2 = force_weights(3, 20.0, a=-100.0, b=90.0)  # 0.9, 0.85, 0.8
-    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2)
+W2 = force_weights(3, 20.0, a=-100.0, b=90.0)  # 0.9, 0.85, 0.8
+
+
+def _stepped_outputs(fusion, ticks):
+    """Feeds each tick to ``fusion`` for one update; yields (tick, c after it)."""
     context = fusion.CreateDefaultContext()
     simulator = Simulator(fusion, context)
     ports = {name: fusion.GetInputPort(name)
              for name in ("c_image", "c_force", "c_force_valid", "drill_index")}
-    previous = np.zeros(16)
-    for k, (c_image, c_force, valid, index) in enumerate(ticks):
+    for k, tick in enumerate(ticks):
+        c_image, c_force, valid, index = tick
         ports["c_image"].FixValue(context, c_image)
         ports["c_force"].FixValue(context, c_force)
         ports["c_force_valid"].FixValue(context, [1.0 if valid else 0.0])
         ports["drill_index"].FixValue(context, [float(index)])
         simulator.AdvanceTo(0.1 * k + 0.05)
-        c = fusion.GetOutputPort("c").Eval(context)
+        yield tick, fusion.GetOutputPort("c").Eval(context).copy()
+
+
+@settings(max_examples=25, deadline=None)
+@given(ticks=FORCE_TICKS)
+def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(ticks):
+    w2 = W2
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2)
+    previous = np.zeros(16)
+    for (c_image, c_force, valid, index), c in _stepped_outputs(fusion, ticks):
         expected = upsample_periodic(np.array(c_image), 16)
         if valid:  # the three points after the drill's, by their weights
             ahead = (index + 1 + np.arange(3)) % 16
@@ -133,35 +142,14 @@ def test_fuse_with_memory_matches_fuse_in_the_window_and_keeps_the_correction_af
 
 
 @settings(max_examples=25, deadline=None)
-@given(
-    ticks=st.lists(
-        st.tuples(
-            st.lists(st.floats(0, 1), min_size=4, max_size=4),  # c_image
-            st.lists(st.floats(-0.2, 1.2), min_size=3, max_size=3),  # c_force
-            st.booleans(),  # c_force_valid
-            st.integers(0, 15),  # drill_index
-        ),
-        min_size=1, max_size=6,
-    )
-)
+@given(ticks=FORCE_TICKS)
 def test_fusion_with_memory_in_range_monotone_and_image_where_force_never_came(ticks):
-    w2 = force_weights(3, 20.0, a=-100.0, b=90.0)
-    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2,
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=W2,
                     memory_s=0.3)
-    context = fusion.CreateDefaultContext()
-    simulator = Simulator(fusion, context)
-    ports = {name: fusion.GetInputPort(name)
-             for name in ("c_image", "c_force", "c_force_valid", "drill_index")}
     previous, reached = np.zeros(16), np.zeros(16, bool)
-    for k, (c_image, c_force, valid, index) in enumerate(ticks):
-        ports["c_image"].FixValue(context, c_image)
-        ports["c_force"].FixValue(context, c_force)
-        ports["c_force_valid"].FixValue(context, [1.0 if valid else 0.0])
-        ports["drill_index"].FixValue(context, [float(index)])
-        simulator.AdvanceTo(0.1 * k + 0.05)
+    for (c_image, _, valid, index), c in _stepped_outputs(fusion, ticks):
         if valid:
             reached[(index + 1 + np.arange(3)) % 16] = True
-        c = fusion.GetOutputPort("c").Eval(context)
         assert np.all(c >= previous) and np.all((c >= 0) & (c <= 1))
         image_max = np.maximum(previous, upsample_periodic(np.array(c_image), 16))
         np.testing.assert_allclose(c[~reached], image_max[~reached], atol=1e-12)
