@@ -108,14 +108,13 @@ def _stepped_outputs(fusion, ticks):
 @settings(max_examples=25, deadline=None)
 @given(ticks=FORCE_TICKS)
 def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(ticks):
-    w2 = W2
-    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=w2)
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=W2)
     previous = np.zeros(16)
     for (c_image, c_force, valid, index), c in _stepped_outputs(fusion, ticks):
         expected = upsample_periodic(np.array(c_image), 16)
         if valid:  # the three points after the drill's, by their weights
             ahead = (index + 1 + np.arange(3)) % 16
-            expected[ahead] = (1 - w2) * expected[ahead] + w2 * np.array(c_force)
+            expected[ahead] = (1 - W2) * expected[ahead] + W2 * np.array(c_force)
         expected = np.maximum(previous, np.clip(expected, 0.0, 1.0))
         np.testing.assert_allclose(c, expected, atol=1e-12)
         assert np.all(c >= previous) and np.all((c >= 0) & (c <= 1))
