@@ -184,8 +184,9 @@ def _add_image_net_arguments(parser: argparse.ArgumentParser) -> None:
 def _add_force_lstm_arguments(parser: argparse.ArgumentParser, weights_flag: str) -> None:
     """--kind, --data and the checkpoint of the commands that train or read a force LSTM."""
     parser.add_argument("--kind", choices=("egg", "mouse"), required=True)
-    parser.add_argument("--data", metavar="DIR", default=None,
-                        help="dataset folder (default runs/dataset_force_<kind>)")
+    parser.add_argument("--data", metavar="DIR", nargs="+", default=None,
+                        help="dataset folder(s), splits pooled by name (default "
+                        "runs/dataset_force_<kind>)")
     parser.add_argument(weights_flag, dest="weights", metavar="FILE", default=None,
                         help="checkpoint (default models/force_lstm_<kind>.pt)")
 
@@ -299,6 +300,15 @@ def _network_paths(
     return data, Path(weights or MODELS_DIR / f"{checkpoint}_{args.kind}.pt")
 
 
+def _force_paths(args: argparse.Namespace) -> tuple[list[Path], Path]:
+    """The force dataset folders (``--data``, one or more, or runs/dataset_force_<kind>)
+    and the checkpoint of a ``force`` command."""
+    from craniodrill.models import MODELS_DIR
+
+    folders = [Path(folder) for folder in (args.data or [f"runs/dataset_force_{args.kind}"])]
+    return folders, Path(args.weights or MODELS_DIR / f"force_lstm_{args.kind}.pt")
+
+
 def _report_missing(*paths: Path) -> bool:
     """Prints a one-line error for the first of ``paths`` that is not a file; True then."""
     for path in paths:
@@ -351,8 +361,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _train_force(args: argparse.Namespace) -> int:
-    data, out = _network_paths(args, "force", args.weights)
-    if _no_dataset(data, "force", args.kind):
+    data, out = _force_paths(args)
+    if any(_no_dataset(folder, "force", args.kind) for folder in data):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
         ForceTrainingConfig,
@@ -374,7 +384,8 @@ def _train_force(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     write_accuracy_fit(out, fit["a"], fit["b"], split="val")
     metadata["acc_fit"] = {"a": fit["a"], "b": fit["b"], "split": "val"}
-    card = write_model_card(out, metadata, data, _dataset_command(data, "force"))
+    card = write_model_card(out, metadata, data,
+                            [_dataset_command(folder, "force") for folder in data])
     print(json.dumps({"out": str(out), "card": str(card), "val_metrics": metadata["val_metrics"],
                       "acc_fit_val": metadata["acc_fit"],
                       "wall_time_s": metadata["wall_time_s"]}, indent=2, default=str))
@@ -400,18 +411,25 @@ def _dataset_command(data: Path, what: str) -> str | None:
 
 
 def write_model_card(
-    weights: Path, metadata: dict, data: Path, dataset_command: str | None = None
+    weights: Path, metadata: dict, data: Path | list[Path],
+    dataset_commands: list[str | None] | None = None,
 ) -> Path:
     """``<weights>.json`` beside the checkpoint: its metadata (less the loss history) and
-    the commands that reproduce it, readable without torch."""
-    index = json.loads((data / "index.json").read_text())
-    if dataset_command is None:
-        dataset_command = _dataset_command(data, "image")
+    the commands that reproduce it (recording each dataset folder, then training),
+    readable without torch."""
+    folders = data if isinstance(data, list) else [data]
+    counts: dict[str, int] = {}
+    for folder in folders:
+        for split, count in json.loads((folder / "index.json").read_text()).get(
+                "counts", {}).items():
+            counts[split] = counts.get(split, 0) + count
+    if dataset_commands is None:
+        dataset_commands = [_dataset_command(folder, "image") for folder in folders]
     card = {
         **{key: value for key, value in metadata.items() if key != "history"},
         "final_losses": metadata["history"][-1] if metadata.get("history") else None,
-        "dataset_counts": index.get("counts"),
-        "reproduce": [command for command in (dataset_command, " ".join(
+        "dataset_counts": counts,
+        "reproduce": [command for command in (*dataset_commands, " ".join(
             ["craniodrill", *metadata["command_line"][1:]])) if command],
         "note": "trained on simulated data of the project's specimen, sensor and camera "
                 "models",
@@ -457,8 +475,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _evaluate_force(args: argparse.Namespace) -> int:
-    data, weights = _network_paths(args, "force", args.weights)
-    if _report_missing(data / "index.json", weights):
+    data, weights = _force_paths(args)
+    if _report_missing(*(folder / "index.json" for folder in data), weights):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
         evaluate_force,
@@ -482,7 +500,8 @@ def _evaluate_force(args: argparse.Namespace) -> int:
     }, "craniodrill evaluate force")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = {"kind": args.kind, **result, "weights": str(weights), "dataset": str(data),
+    result = {"kind": args.kind, **result, "weights": str(weights),
+              "dataset": [str(folder) for folder in data] if len(data) > 1 else str(data[0]),
               "note": "simulated: held-out trials of the project's specimen and sensor models"}
     (out / "force_eval.json").write_text(json.dumps(result, indent=2) + "\n")
     plot_accuracy_curve(result, out / "force_accuracy.png",

@@ -110,9 +110,12 @@ def record_trial(
 
 def run_trial_jobs(
     record, jobs: Sequence[tuple], workers: int, description: str, progress: bool = True,
+    on_result=None,
 ) -> list:
     """``record(*job)`` for each job, in order: in this process (workers <= 1) or a fresh
-    process a trial (nothing cached by one trial slows the next), with a progress bar."""
+    process a trial (nothing cached by one trial slows the next), with a progress bar.
+    ``on_result(results_so_far)``, if given, runs after each trial (to write an index as
+    it goes, so that an interrupted recording keeps what it has)."""
     results = []
     with tqdm(total=len(jobs), unit="trial", disable=not progress, file=sys.stderr,
               desc=description) as bar:
@@ -120,11 +123,15 @@ def run_trial_jobs(
             for job in jobs:
                 results.append(record(*job))
                 bar.update()
+                if on_result is not None:
+                    on_result(results)
         else:
             with ProcessPoolExecutor(workers, max_tasks_per_child=1) as pool:
                 for result in pool.map(record, *zip(*jobs, strict=True)):
                     results.append(result)
                     bar.update()
+                    if on_result is not None:
+                        on_result(results)
     return results
 
 

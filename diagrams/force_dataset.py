@@ -193,22 +193,35 @@ def record_force_dataset(
     recorded = _recorded_entries(out_dir, kind, mode, max_time_s, overrides)
     jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)
             for t in range(trials) if recorded.get(t, {}).get("seed") != first_seed + t]
-    entries = run_trial_jobs(record_trial, jobs, workers, f"force dataset {kind}", progress)
-    done = {entry["trial"] for entry in entries}
-    entries += [{**entry, "split": splits[t]} for t, entry in recorded.items()
-                if t < trials and t not in done and entry.get("seed") == first_seed + t]
-    entries.sort(key=lambda entry: entry["trial"])
-    index = {
-        "kind": kind,
-        "rate_hz": RATE_HZ,
-        "channels": list(CHANNELS),
-        "trials": entries,
-        "counts": {split: sum(e["split"] == split for e in entries)
-                   for split in ("train", "val", "test")},
-        "rows": int(sum(e["rows"] for e in entries)),
-        "recorded_with": {"trials": trials, "first_seed": first_seed, "mode": mode,
-                          "max_time_s": max_time_s, "overrides": list(overrides)},
-        "note": "simulated: force and ground truth of the project's specimen and sensor models",
-    }
-    (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
+    settings = {"trials": trials, "first_seed": first_seed, "mode": mode,
+                "max_time_s": max_time_s, "overrides": list(overrides)}
+
+    def write_index(new_entries: list[dict]) -> dict:
+        done = {entry["trial"] for entry in new_entries}
+        entries = [*new_entries, *({**entry, "split": splits[t]} for t, entry in recorded.items()
+                                   if t < trials and t not in done
+                                   and entry.get("seed") == first_seed + t)]
+        entries.sort(key=lambda entry: entry["trial"])
+        index = {
+            "kind": kind,
+            "rate_hz": RATE_HZ,
+            "channels": list(CHANNELS),
+            "trials": entries,
+            "counts": {split: sum(e["split"] == split for e in entries)
+                       for split in ("train", "val", "test")},
+            "rows": int(sum(e["rows"] for e in entries)),
+            "complete": len(entries) == trials,
+            "recorded_with": settings,
+            "note": "simulated: force and ground truth of the project's specimen and sensor models",
+        }
+        # Written after every trial (through a temporary file, so a reader never sees half
+        # of it): an interrupted recording resumes from what it kept.
+        temporary = out_dir / (INDEX + ".tmp")
+        temporary.write_text(json.dumps(index, indent=1) + "\n")
+        temporary.replace(out_dir / INDEX)
+        return index
+
+    entries = run_trial_jobs(record_trial, jobs, workers, f"force dataset {kind}", progress,
+                             on_result=write_index)
+    index = write_index(entries)
     return index

@@ -44,7 +44,8 @@ Dataset folder (``craniodrill dataset force``; ``diagrams.force_dataset`` writes
     DIR/trials/tNNNN.npy   one trial: an S x 8 float64 array, rows as above
 
 The split is 80/10/10 by trial (``diagrams.dataset.split_of_trials``): windows of one
-trial overlap, so they never straddle splits.
+trial overlap, so they never straddle splits. Training and evaluation take one folder or
+several (recordings with different settings), whose splits are pooled by name.
 
 Network (structure after He et al. 2019, whose RNN runs LSTM layers over a short
 history of sensor samples and maps the last hidden state through fully connected layers
@@ -77,6 +78,7 @@ import math
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -309,6 +311,20 @@ def measure_lstm_ms(model: ForceLstm, threads: int = 1, repeats: int = 100) -> f
 # -- datasets ------------------------------------------------------------------------------
 
 
+DatasetDirs = str | Path | Sequence[str | Path]
+
+
+def dataset_dirs(dataset_dir: DatasetDirs) -> list[Path]:
+    """One dataset folder or several (their splits are pooled: train with train, val with
+    val, test with test), as a list of paths."""
+    if isinstance(dataset_dir, (str, Path)):
+        return [Path(dataset_dir)]
+    folders = [Path(folder) for folder in dataset_dir]
+    if not folders:
+        raise ValueError("force dataset: no dataset folder given")
+    return folders
+
+
 def read_index(dataset_dir: str | Path) -> dict:
     path = Path(dataset_dir) / INDEX
     try:
@@ -320,26 +336,39 @@ def read_index(dataset_dir: str | Path) -> dict:
     return index
 
 
-def load_trials(dataset_dir: str | Path, split: str) -> list[np.ndarray]:
-    """The S x 8 arrays of one split's trials, in index order."""
-    dataset_dir = Path(dataset_dir)
+def dataset_kind(dataset_dir: DatasetDirs) -> str | None:
+    """The specimen kind of one or several dataset folders (all must agree)."""
+    folders = dataset_dirs(dataset_dir)
+    kinds = [read_index(folder).get("kind") for folder in folders]
+    for folder, kind in zip(folders, kinds, strict=True):
+        if kind != kinds[0]:
+            raise ValueError(f"{folder / INDEX}: kind {kind!r} differs from "
+                             f"{folders[0] / INDEX}'s {kinds[0]!r}")
+    return kinds[0]
+
+
+def load_trials(dataset_dir: DatasetDirs, split: str) -> list[np.ndarray]:
+    """The S x 8 arrays of one split's trials, in index order (folder by folder)."""
     trials = []
-    for entry in read_index(dataset_dir)["trials"]:
-        if entry["split"] != split:
-            continue
-        path = dataset_dir / entry["file"]
-        try:
-            sequence = np.load(path)
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: cannot read a force trial ({error})") from None
-        if sequence.ndim != 2 or sequence.shape[1] != len(CHANNELS):
-            raise ValueError(f"{path}: a trial must be S x {len(CHANNELS)}, got {sequence.shape}")
-        trials.append(np.asarray(sequence, dtype=float))
+    for folder in dataset_dirs(dataset_dir):
+        for entry in read_index(folder)["trials"]:
+            if entry["split"] != split:
+                continue
+            path = folder / entry["file"]
+            try:
+                sequence = np.load(path)
+            except (OSError, ValueError) as error:
+                raise ValueError(f"{path}: cannot read a force trial ({error})") from None
+            if sequence.ndim != 2 or sequence.shape[1] != len(CHANNELS):
+                raise ValueError(
+                    f"{path}: a trial must be S x {len(CHANNELS)}, got {sequence.shape}"
+                )
+            trials.append(np.asarray(sequence, dtype=float))
     return trials
 
 
 def split_windows(
-    dataset_dir: str | Path, split: str, config: ForceLstmConfig, stride: int = 1
+    dataset_dir: DatasetDirs, split: str, config: ForceLstmConfig, stride: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """All windows of a split: inputs (N, L, 7), targets (N, K)."""
     inputs, targets = [], []
@@ -352,15 +381,32 @@ def split_windows(
     return np.concatenate(inputs), np.concatenate(targets)
 
 
-def dataset_hash(dataset_dir: str | Path) -> str:
-    """sha256 of index.json and of every trial file's bytes."""
-    dataset_dir = Path(dataset_dir)
-    digest = hashlib.sha256((dataset_dir / INDEX).read_bytes())
-    for entry in read_index(dataset_dir)["trials"]:
-        path = dataset_dir / entry["file"]
+def _folder_hash(folder: Path) -> str:
+    digest = hashlib.sha256((folder / INDEX).read_bytes())
+    for entry in read_index(folder)["trials"]:
+        path = folder / entry["file"]
         digest.update(entry["file"].encode())
         digest.update(path.read_bytes() if path.exists() else b"missing")
     return digest.hexdigest()
+
+
+def dataset_hash(dataset_dir: DatasetDirs) -> str:
+    """sha256 of index.json and of every trial file's bytes (several folders: of their
+    hashes, in order)."""
+    hashes = [_folder_hash(folder) for folder in dataset_dirs(dataset_dir)]
+    if len(hashes) == 1:
+        return hashes[0]
+    return hashlib.sha256("".join(hashes).encode()).hexdigest()
+
+
+def dataset_label(dataset_dir: DatasetDirs) -> str | list[str]:
+    """The folder (or folders) as recorded in a checkpoint's metadata."""
+    folders = [str(folder) for folder in dataset_dirs(dataset_dir)]
+    return folders[0] if len(folders) == 1 else folders
+
+
+def _split_error_path(dataset_dir: DatasetDirs) -> str:
+    return ", ".join(str(folder / INDEX) for folder in dataset_dirs(dataset_dir))
 
 
 class WindowSampler:
@@ -431,7 +477,7 @@ def val_metrics(
 
 
 def train_force_lstm(
-    dataset_dir: str | Path,
+    dataset_dir: DatasetDirs,
     out_path: str | Path,
     steps: int = 4000,
     seed: int = 0,
@@ -450,8 +496,9 @@ def train_force_lstm(
 
     config = config or ForceLstmConfig()
     train_config = train_config or ForceTrainingConfig()
-    arguments = {"dataset_dir": str(dataset_dir), "out_path": str(out_path), "steps": steps,
-                 "seed": seed, "batch_size": batch_size, "time_limit_s": time_limit_s}
+    arguments = {"dataset_dir": dataset_label(dataset_dir), "out_path": str(out_path),
+                 "steps": steps, "seed": seed, "batch_size": batch_size,
+                 "time_limit_s": time_limit_s}
     start = time.perf_counter()
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(train_config.threads)
@@ -460,11 +507,11 @@ def train_force_lstm(
     torch.set_flush_denormal(True)
     try:
         torch.manual_seed(seed)
-        index = read_index(dataset_dir)
+        kind = dataset_kind(dataset_dir)
         sampler = WindowSampler(load_trials(dataset_dir, "train"), config, seed)
         if len(sampler) == 0:
             raise ValueError(
-                f"{Path(dataset_dir) / INDEX}: no training window (trials shorter than "
+                f"{_split_error_path(dataset_dir)}: no training window (trials shorter than "
                 f"L + K = {config.window + config.horizon} rows?)"
             )
         model = ForceLstm(config)
@@ -539,14 +586,14 @@ def train_force_lstm(
         model.eval()
         metadata = {
             "format": CHECKPOINT_FORMAT,
-            "kind": index.get("kind"),
+            "kind": kind,
             "config": asdict(config),
             "train_config": asdict(train_config),
             "channels": list(CHANNELS),
             "normalisation": {"mean": [float(v) for v in mean], "std": [float(v) for v in std],
                               "channels": list(CHANNELS[:N_INPUTS]),
                               "z_relative_to_last": config.z_relative_to_last},
-            "dataset_dir": str(dataset_dir),
+            "dataset_dir": dataset_label(dataset_dir),
             "dataset_hash": dataset_hash(dataset_dir),
             "n_train_windows": len(sampler),
             "arguments": arguments,
@@ -649,14 +696,14 @@ def fit_accuracy_line(dt_s: np.ndarray, acc: np.ndarray) -> tuple[float, float]:
 
 
 def accuracy_curve(
-    model: ForceLstm, dataset_dir: str | Path, split: str = "test",
+    model: ForceLstm, dataset_dir: DatasetDirs, split: str = "test",
     tolerance: float = 0.05, stride: int = 1,
 ) -> dict:
     """acc(Δt) over one split's windows (module docstring) and its line fit:
     {"acc_curve" (K, %), "dt_s" (K, s), "acc_at_0", "a", "b", "n_windows", "tolerance"}."""
     inputs, targets = split_windows(dataset_dir, split, model.config, stride)
     if len(inputs) == 0:
-        raise ValueError(f"{Path(dataset_dir) / INDEX}: no window in split {split!r}")
+        raise ValueError(f"{_split_error_path(dataset_dir)}: no window in split {split!r}")
     predicted = predict_batch(model, inputs)
     acc = accuracy_of_predictions(predicted, targets, tolerance)
     dt = horizon_times(model.config.horizon, model.config.rate_hz)
@@ -692,7 +739,7 @@ def errors_by_completion(
 
 
 def evaluate_force(
-    model: ForceLstm, dataset_dir: str | Path, split: str = "test",
+    model: ForceLstm, dataset_dir: DatasetDirs, split: str = "test",
     tolerance: float = 0.05, stride: int = 1, threads: int = 1,
 ) -> dict:
     """``accuracy_curve`` plus the median inference time (ms, ``threads`` torch threads)."""

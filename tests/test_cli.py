@@ -67,3 +67,53 @@ def test_perception_commands_name_what_is_missing(tmp_path):
         assert result.returncode == 2, result.stderr
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and str(tmp_path) in lines[0], result.stderr
+
+
+def _tiny_force_dataset(root, seed: int, recorded_with: dict | None = None):
+    """Three 420-row random trials (train, val, test): enough for one 320 + 80 window."""
+    import numpy as np
+
+    from craniodrill.perception.force_lstm import CHANNELS
+
+    (root / "trials").mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    entries = []
+    for t, split in enumerate(("train", "val", "test")):
+        table = rng.normal(size=(420, 8))
+        table[:, 7] = np.clip(np.linspace(0.0, 1.0, 420) + 0.01 * table[:, 7], 0.0, 1.0)
+        np.save(root / f"trials/t{t:04d}.npy", table)
+        entries.append({"file": f"trials/t{t:04d}.npy", "trial": t, "seed": seed + t,
+                        "split": split, "rows": 420})
+    index = {"kind": "egg", "rate_hz": 20.0, "channels": list(CHANNELS), "trials": entries,
+             "counts": {"train": 1, "val": 1, "test": 1}}
+    if recorded_with:
+        index["recorded_with"] = recorded_with
+    (root / "index.json").write_text(json.dumps(index))
+    return root
+
+
+def test_train_and_evaluate_force_on_two_dataset_folders(tmp_path):
+    first = _tiny_force_dataset(tmp_path / "a", 0, {
+        "trials": 3, "first_seed": 0, "mode": "image", "max_time_s": 600.0,
+        "overrides": ["planner.stop_level=0.95"]})
+    second = _tiny_force_dataset(tmp_path / "b", 100)
+    weights = tmp_path / "lstm.pt"
+    _run("train", "force", "--kind", "egg", "--data", str(first), str(second),
+         "--out", str(weights), "--steps", "2")
+    card = json.loads(weights.with_suffix(".json").read_text())
+    assert card["dataset_counts"] == {"train": 2, "val": 2, "test": 2}
+    assert card["dataset_dir"] == [str(first), str(second)]
+    assert card["reproduce"][0] == (
+        f"craniodrill dataset force --kind egg --trials 3 --first-seed 0 --mode image "
+        f"--max-time 600.0 --out {first} --set planner.stop_level=0.95")
+    assert card["reproduce"][1].startswith("craniodrill train force --kind egg --data")
+    result = _run("evaluate", "force", "--kind", "egg", "--data", str(first), str(second),
+                  "--weights", str(weights), "--out", str(tmp_path / "eval"))
+    evaluation = json.loads((tmp_path / "eval" / "force_eval.json").read_text())
+    assert evaluation["n_windows"] == 2 * 21 and evaluation["dataset"] == [str(first),
+                                                                          str(second)]
+    assert "acc_at_0" in result.stdout
+    missing = _run("evaluate", "force", "--kind", "egg", "--data", str(first),
+                   str(tmp_path / "none"), "--out", str(tmp_path / "e2"), "--weights",
+                   str(weights), check=False)
+    assert missing.returncode == 2 and str(tmp_path / "none") in missing.stderr

@@ -144,6 +144,32 @@ def test_record_force_dataset_short_oracle_trial(tmp_path: Path):
     assert longer["recorded_with"]["trials"] == 2 and longer["rows"] == 800
 
 
+def test_interrupted_force_recording_keeps_its_index(tmp_path: Path, monkeypatch):
+    from craniodrill.diagrams import force_dataset
+
+    real_record = force_dataset.record_trial
+
+    def record_then_interrupt(*job):
+        if job[2] == 1:  # the second trial: the operator presses Ctrl-C
+            raise KeyboardInterrupt
+        return real_record(*job)
+
+    monkeypatch.setattr(force_dataset, "record_trial", record_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        record_force_dataset("egg", 2, tmp_path, mode="oracle", max_time_s=2.0, workers=1,
+                             progress=False)
+    kept = json.loads((tmp_path / "index.json").read_text())
+    assert [e["trial"] for e in kept["trials"]] == [0] and kept["complete"] is False
+    recorded_at = (tmp_path / kept["trials"][0]["file"]).stat().st_mtime_ns
+
+    monkeypatch.setattr(force_dataset, "record_trial", real_record)
+    resumed = record_force_dataset("egg", 2, tmp_path, mode="oracle", max_time_s=2.0,
+                                   workers=1, progress=False)
+    assert [e["seed"] for e in resumed["trials"]] == [2000, 2001] and resumed["complete"]
+    assert (tmp_path / kept["trials"][0]["file"]).stat().st_mtime_ns == recorded_at
+    assert not (tmp_path / "index.json.tmp").exists()
+
+
 def test_record_force_dataset_rejects_bad_arguments(tmp_path: Path):
     for kwargs, name in (({"kind": "cat"}, "kind"), ({"trials": 0}, "trials"),
                          ({"mode": "force"}, "mode"), ({"workers": 0}, "workers"),

@@ -15,6 +15,8 @@ from craniodrill.perception.force_lstm import (
     accuracy_curve,
     accuracy_of_predictions,
     cut_windows,
+    dataset_hash,
+    dataset_kind,
     errors_by_completion,
     evaluate_force,
     fit_accuracy_line,
@@ -28,6 +30,7 @@ from craniodrill.perception.force_lstm import (
     predict_batch,
     relative_inputs,
     save_checkpoint,
+    split_windows,
     train_force_lstm,
     write_accuracy_fit,
 )
@@ -42,7 +45,8 @@ def indexed_sequence(rows: int) -> np.ndarray:
     return sequence
 
 
-def write_dataset(root: Path, trials: list[np.ndarray], splits: list[str]) -> Path:
+def write_dataset(root: Path, trials: list[np.ndarray], splits: list[str],
+                  kind: str = "egg") -> Path:
     (root / "trials").mkdir(parents=True, exist_ok=True)
     entries = []
     for t, (sequence, split) in enumerate(zip(trials, splits, strict=True)):
@@ -50,7 +54,7 @@ def write_dataset(root: Path, trials: list[np.ndarray], splits: list[str]) -> Pa
         np.save(root / name, sequence)
         entries.append({"file": name, "trial": t, "seed": t, "split": split,
                         "rows": len(sequence)})
-    index = {"kind": "egg", "rate_hz": 20.0, "channels": list(CHANNELS), "trials": entries}
+    index = {"kind": kind, "rate_hz": 20.0, "channels": list(CHANNELS), "trials": entries}
     (root / "index.json").write_text(json.dumps(index))
     return root
 
@@ -190,6 +194,24 @@ def test_accuracy_curve_on_a_known_case(tmp_path: Path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no window in split 'val'"):
         accuracy_curve(model, tmp_path, "val")
+
+
+def test_several_folders_pool_their_splits_by_name(tmp_path: Path):
+    config = ForceLstmConfig(window=4, horizon=2, hidden=4, head_hidden=4)
+    first = write_dataset(tmp_path / "a", [indexed_sequence(10), indexed_sequence(7)],
+                          ["test", "train"])
+    second = write_dataset(tmp_path / "b", [indexed_sequence(8)], ["test"])
+    # 10 - 4 - 2 + 1 = 5 windows from the first folder's test trial, then 3 from the
+    # second's, in folder order; the train trial stays out.
+    inputs, targets = split_windows([first, second], "test", config)
+    assert len(inputs) == 8
+    np.testing.assert_allclose(targets[:, 0], [0.004, 0.005, 0.006, 0.007, 0.008,
+                                               0.004, 0.005, 0.006])
+    assert dataset_kind([first, second]) == "egg"
+    assert dataset_hash(first) != dataset_hash([first, second]) != dataset_hash([second, first])
+    mouse = write_dataset(tmp_path / "m", [indexed_sequence(8)], ["test"], kind="mouse")
+    with pytest.raises(ValueError, match="kind 'mouse' differs"):
+        dataset_kind([first, mouse])
 
 
 def test_accuracy_of_predictions_and_line_fit():
