@@ -738,12 +738,42 @@ def errors_by_completion(
     return rows
 
 
+SIGNAL_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 1.0)
+
+
+def signals_by_completion(
+    trials: list[np.ndarray], edges: tuple[float, ...] = SIGNAL_BINS,
+) -> list[dict]:
+    """What the sensor shows at each true completion bin [lo, hi) (the last closed), over
+    the rows of ``trials`` (S x 8): the share of rows, mean and standard deviation of
+    force_z (N), mean in-plane force magnitude (N) and mean v_z (m/s). Where the force
+    of two bins is the same within its spread, no network can tell them apart from it."""
+    rows = np.concatenate(trials) if trials else np.zeros((0, len(CHANNELS)))
+    completion, force_z = rows[:, 7], rows[:, 2]
+    in_plane, v_z = np.hypot(rows[:, 0], rows[:, 1]), rows[:, 6]
+    table = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = (completion >= lo) & ((completion < hi) | (hi == edges[-1])
+                                       & (completion <= hi))
+        some = bool(inside.any())
+        table.append({
+            "lo": lo, "hi": hi, "share": float(inside.mean()) if len(rows) else 0.0,
+            "force_z_mean": float(force_z[inside].mean()) if some else None,
+            "force_z_std": float(force_z[inside].std()) if some else None,
+            "force_xy_mean": float(in_plane[inside].mean()) if some else None,
+            "v_z_mean": float(v_z[inside].mean()) if some else None,
+        })
+    return table
+
+
 def evaluate_force(
     model: ForceLstm, dataset_dir: DatasetDirs, split: str = "test",
     tolerance: float = 0.05, stride: int = 1, threads: int = 1,
 ) -> dict:
-    """``accuracy_curve`` plus the median inference time (ms, ``threads`` torch threads)."""
+    """``accuracy_curve``, the split's ``signals_by_completion`` and the median inference
+    time (ms, ``threads`` torch threads)."""
     result = accuracy_curve(model, dataset_dir, split, tolerance, stride)
+    result["signals_by_completion"] = signals_by_completion(load_trials(dataset_dir, split))
     result["lstm_ms_median"] = measure_lstm_ms(model, threads=threads)
     result["lstm_threads"] = threads
     return result

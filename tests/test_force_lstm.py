@@ -30,6 +30,7 @@ from craniodrill.perception.force_lstm import (
     predict_batch,
     relative_inputs,
     save_checkpoint,
+    signals_by_completion,
     split_windows,
     train_force_lstm,
     write_accuracy_fit,
@@ -303,6 +304,23 @@ def test_errors_by_completion_bins_by_the_truth():
     # The top bin is closed: 1.0 is in it.
     np.testing.assert_allclose([rows[3]["mae"], rows[3]["bias"], rows[3]["acc"]],
                                [0.125, -0.125, 0.0])
+
+
+def test_signals_by_completion_on_hand_made_rows():
+    rows = np.zeros((4, 8))
+    rows[:, 7] = [0.0, 0.2, 0.95, 1.0]  # bins [0, 0.3): 2 rows; [0.9, 1]: 2 rows
+    rows[:, 2] = [-0.1, -0.3, -0.02, -0.04]
+    rows[:, 0], rows[:, 1] = [3.0, 0.0, 0.0, 0.0], [4.0, 0.0, 0.0, 0.0]
+    rows[:, 6] = [-6e-6, -4e-6, 0.0, 0.0]
+    table = signals_by_completion([rows[:2], rows[2:]], edges=(0.0, 0.3, 0.6, 0.9, 1.0))
+    assert [(b["lo"], b["share"]) for b in table] == [(0.0, 0.5), (0.3, 0.0), (0.6, 0.0),
+                                                      (0.9, 0.5)]
+    assert table[0]["force_z_mean"] == pytest.approx(-0.2)
+    assert table[0]["force_z_std"] == pytest.approx(0.1)
+    assert table[0]["force_xy_mean"] == pytest.approx(2.5)
+    assert table[0]["v_z_mean"] == pytest.approx(-5e-6)
+    assert table[3]["force_z_mean"] == pytest.approx(-0.03)
+    assert table[1]["force_z_mean"] is None
 
 
 def test_force_loss_weights_high_targets_by_top_weight():
