@@ -492,9 +492,11 @@ def _evaluate_force(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     # The fit fusion reads (w2 = acc(dt) / 100) comes from this evaluation, never the
     # paper's constants.
-    write_accuracy_fit(weights, result["a"], result["b"], split=args.split)
+    write_accuracy_fit(weights, result["a"], result["b"], split=args.split,
+                       blind_level=result["force_blind_level"])
     _update_model_card(weights, {
         "acc_fit": {"a": result["a"], "b": result["b"], "split": args.split},
+        "force_blind_level": result["force_blind_level"],
         "force_eval": {key: result[key] for key in
                        ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")},
     }, "craniodrill evaluate force")

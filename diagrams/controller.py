@@ -186,6 +186,8 @@ def make_fusion(scenario: Scenario, force_model=None) -> System:
         planner.n, planner.m, planner.rate_hz, force_window=config.horizon,
         force_weights_k=force_weights(config.horizon, config.rate_hz, fit["a"], fit["b"]),
         memory_s=scenario.perception.fusion_memory_s,
+        # Measured by `evaluate force` (1.0, no blind range, for weights without it).
+        blind_level=float(force_model.metadata.get("force_blind_level", 1.0)),
     )
 
 

@@ -656,13 +656,17 @@ def load_force_lstm(path: str | Path) -> ForceLstm:
 
 
 def write_accuracy_fit(
-    checkpoint_path: str | Path, a: float, b: float, split: str | None = None
+    checkpoint_path: str | Path, a: float, b: float, split: str | None = None,
+    blind_level: float | None = None,
 ) -> None:
     """Stores ``metadata["acc_fit"] = {"a": a, "b": b, "split": split}`` (acc(Δt) = a Δt +
     b, %, Δt in s; ``split``: the dataset split it was measured on) in the checkpoint,
-    for fusion's weights w2."""
+    for fusion's weights w2; with ``blind_level`` (``force_blind_level``) also
+    ``metadata["force_blind_level"]``."""
     checkpoint = _read_checkpoint(checkpoint_path)
     checkpoint["metadata"]["acc_fit"] = {"a": float(a), "b": float(b), "split": split}
+    if blind_level is not None:
+        checkpoint["metadata"]["force_blind_level"] = float(blind_level)
     path = Path(checkpoint_path)
     temporary = path.with_name(path.name + ".tmp")
     torch.save(checkpoint, str(temporary))
@@ -766,6 +770,27 @@ def signals_by_completion(
     return table
 
 
+def force_blind_level(signals: list[dict]) -> float:
+    """The completion from which on the force no longer tells the bins apart: the lower
+    edge of the run of ``signals_by_completion`` bins, ending at the top bin, whose mean
+    force_z is within one standard deviation (the larger of the two bins') of the top
+    bin's. 1.0 when the bin below the top already differs (no blind range).
+
+    Above it the LSTM can only guess from the past (it regresses to the mean there), so
+    fusion does not let it lower the image (``systems.fusion.fuse_with_memory``)."""
+    measured = [row for row in signals if row.get("force_z_mean") is not None]
+    if len(measured) < 2:
+        return 1.0
+    top = measured[-1]
+    level = 1.0
+    for row in reversed(measured[:-1]):
+        spread = max(row["force_z_std"], top["force_z_std"])
+        if abs(row["force_z_mean"] - top["force_z_mean"]) > spread:
+            break
+        level = row["lo"]
+    return float(level)
+
+
 def evaluate_force(
     model: ForceLstm, dataset_dir: DatasetDirs, split: str = "test",
     tolerance: float = 0.05, stride: int = 1, threads: int = 1,
@@ -774,6 +799,7 @@ def evaluate_force(
     time (ms, ``threads`` torch threads)."""
     result = accuracy_curve(model, dataset_dir, split, tolerance, stride)
     result["signals_by_completion"] = signals_by_completion(load_trials(dataset_dir, split))
+    result["force_blind_level"] = force_blind_level(result["signals_by_completion"])
     result["lstm_ms_median"] = measure_lstm_ms(model, threads=threads)
     result["lstm_threads"] = threads
     return result

@@ -83,6 +83,7 @@ def fuse_with_memory(
     w2_force: np.ndarray | None,
     correction: np.ndarray,
     blend: float,
+    blind_level: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fusion that remembers what the force said: (estimate, new correction).
 
@@ -93,13 +94,20 @@ def fuse_with_memory(
     is ``fuse``; points no prediction ever reached have no correction, so there it is
     c_image. The running maximum over such estimates stays close to the truth where
     ``fuse``'s does not: outside the window ``fuse`` returns the raw image, so c could
-    never fall below it (module docstring)."""
+    never fall below it (module docstring).
+
+    ``blind_level``: a prediction at or above it may raise the image but never lower it
+    (its target correction is at least 0): there the force no longer discriminates
+    completion (``perception.force_lstm.force_blind_level``), and a network that
+    regresses to the mean would pull points that are through below 1."""
     correction = np.array(correction, dtype=float)
     c_image_n = np.asarray(c_image_n, dtype=float)
     if c_force is not None and len(c_force):
         n = len(c_image_n)
         indices = (drill_index + 1 + np.arange(len(c_force))) % n
-        target = np.asarray(w2_force) * (np.asarray(c_force) - c_image_n[indices])
+        c_force = np.asarray(c_force, dtype=float)
+        target = np.asarray(w2_force) * (c_force - c_image_n[indices])
+        target = np.where(c_force >= blind_level, np.maximum(target, 0.0), target)
         correction[indices] += blend * (target - correction[indices])
     estimate = c_image_n + correction
     return np.minimum(np.maximum(estimate, 0.0), 1.0), correction
@@ -130,7 +138,8 @@ class Fusion(LeafSystem):
     ``drill_index``: 1, the trajectory index under the drill when ``c_force`` was made.
     ``c``: n, in [0, 1], never decreasing; updated
     periodically at ``rate_hz``. ``memory_s`` (s): 0 for the paper's rule, > 0 for the
-    correction carried between passes (module docstring).
+    correction carried between passes (module docstring); ``blind_level``: there, force
+    predictions at or above it only raise the image (``fuse_with_memory``).
     """
 
     def __init__(
@@ -141,6 +150,7 @@ class Fusion(LeafSystem):
         force_window: int = 0,
         force_weights_k: np.ndarray | None = None,
         memory_s: float = 0.0,
+        blind_level: float = 1.0,
     ):
         super().__init__()
         self._n = n
@@ -149,6 +159,7 @@ class Fusion(LeafSystem):
         self._blend = 1.0 - np.exp(-1.0 / (rate_hz * memory_s)) if memory_s > 0 else 0.0
         # The up-sampling from m to n points is fixed: its indices and weights once.
         self._upsampling = _upsampling(m, n)
+        self._blind_level = float(blind_level)
         self._c_image = self.DeclareVectorInputPort("c_image", m)
         self._use_force = force_window > 0
         if self._use_force:
@@ -174,6 +185,7 @@ class Fusion(LeafSystem):
             fused, correction = fuse_with_memory(
                 c_image_n, c_force, drill_index or 0, w2,
                 context.get_discrete_state(self._correction).value(), self._blend,
+                self._blind_level,
             )
             discrete_state.get_mutable_vector(self._correction).SetFromVector(correction)
         previous = context.get_discrete_state(self._state).value()

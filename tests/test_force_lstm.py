@@ -20,6 +20,7 @@ from craniodrill.perception.force_lstm import (
     errors_by_completion,
     evaluate_force,
     fit_accuracy_line,
+    force_blind_level,
     force_loss,
     horizon_times,
     load_force_lstm,
@@ -321,6 +322,24 @@ def test_signals_by_completion_on_hand_made_rows():
     assert table[0]["v_z_mean"] == pytest.approx(-5e-6)
     assert table[3]["force_z_mean"] == pytest.approx(-0.03)
     assert table[1]["force_z_mean"] is None
+
+
+def test_force_blind_level_is_where_the_force_stops_telling_bins_apart():
+    def table(means, stds):
+        edges = np.linspace(0.0, 1.0, len(means) + 1)
+        return [{"lo": float(lo), "force_z_mean": mean, "force_z_std": std}
+                for lo, mean, std in zip(edges[:-1], means, stds, strict=True)]
+
+    # Bins 0.5-0.75 and 0.75-1 alike within a std; 0.25-0.5 differs by 0.2 > 0.05.
+    assert force_blind_level(table([0.0, -0.25, -0.06, -0.05], [0.02, 0.05, 0.03, 0.02])) \
+        == pytest.approx(0.5)
+    # The bin below the top already differs: no blind range.
+    assert force_blind_level(table([0.0, -0.3, -0.2, -0.05], [0.01] * 4)) == 1.0
+    # Empty bins are skipped, and a single measured bin gives no blind range.
+    rows = table([0.0, -0.06, -0.3, -0.05], [0.02, 0.03, 0.05, 0.02])
+    rows[2] = {**rows[2], "force_z_mean": None, "force_z_std": None}
+    assert force_blind_level(rows) == pytest.approx(0.25)
+    assert force_blind_level(rows[-1:]) == 1.0
 
 
 def test_force_loss_weights_high_targets_by_top_weight():

@@ -140,6 +140,33 @@ def test_fuse_with_memory_matches_fuse_in_the_window_and_keeps_the_correction_af
     np.testing.assert_allclose(half, 0.5 * correction)
 
 
+def test_predictions_in_the_blind_range_raise_the_image_but_never_lower_it():
+    c_image = np.full(6, 0.9)
+    w2 = np.array([0.5, 0.5, 0.5])
+    c_force = np.array([0.8, 1.0, 0.4])  # drill at 0: points 1, 2, 3
+    estimate, correction = fuse_with_memory(c_image, c_force, 0, w2, np.zeros(6), 1.0,
+                                            blind_level=0.7)
+    # 0.8 >= 0.7 would lower: held at the image; 1.0 raises; 0.4 < 0.7 lowers.
+    np.testing.assert_allclose(correction[[1, 2, 3]], [0.0, 0.05, -0.25])
+    np.testing.assert_allclose(estimate[[1, 2, 3]], [0.9, 0.95, 0.65])
+    # Without a blind range it is the plain carried mixture.
+    _, plain = fuse_with_memory(c_image, c_force, 0, w2, np.zeros(6), 1.0)
+    np.testing.assert_allclose(plain[[1, 2, 3]], [-0.05, 0.05, -0.25])
+
+
+@settings(max_examples=25, deadline=None)
+@given(ticks=FORCE_TICKS)
+def test_an_all_blind_force_never_takes_fusion_below_the_image(ticks):
+    # blind_level -inf: every prediction (the strategy's out-of-range ones too) is in the
+    # blind range, so c >= the image's running maximum.
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=W2,
+                    memory_s=0.3, blind_level=-np.inf)
+    image_max = np.zeros(16)
+    for (c_image, _, _, _), c in _stepped_outputs(fusion, ticks):
+        image_max = np.maximum(image_max, upsample_periodic(np.array(c_image), 16))
+        assert np.all(c >= image_max - 1e-12) and np.all(c <= 1.0)
+
+
 @settings(max_examples=25, deadline=None)
 @given(ticks=FORCE_TICKS)
 def test_fusion_with_memory_in_range_monotone_and_image_where_force_never_came(ticks):

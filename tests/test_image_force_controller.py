@@ -21,7 +21,7 @@ from craniodrill.perception.force_lstm import (
 from craniodrill.systems.fusion import force_weights
 
 
-def untrained_checkpoint(path: Path, acc_fit: dict | None) -> Path:
+def untrained_checkpoint(path: Path, acc_fit: dict | None, **extra_metadata) -> Path:
     """A force LSTM checkpoint with the default sizes and untrained weights: enough to
     test the wiring (what it predicts does not matter here)."""
     torch.manual_seed(0)
@@ -31,12 +31,14 @@ def untrained_checkpoint(path: Path, acc_fit: dict | None) -> Path:
     metadata = {"format": CHECKPOINT_FORMAT, "config": asdict(config)}
     if acc_fit is not None:
         metadata["acc_fit"] = acc_fit
+    metadata.update(extra_metadata)
     save_checkpoint(model, path, metadata)
     return path
 
 
 def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
-    weights = untrained_checkpoint(tmp_path / "force.pt", {"a": -8.0, "b": 80.0, "split": "val"})
+    weights = untrained_checkpoint(tmp_path / "force.pt", {"a": -8.0, "b": 80.0, "split": "val"},
+                                   force_blind_level=0.7)
     scenario = load_scenario(overrides=[
         "perception.mode=image_force", f"perception.force_weights={weights}",
         "simulation.progress=false", "simulation.max_time_s=17",
@@ -58,6 +60,7 @@ def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
     assert 0 <= index < scenario.planner.n and index == int(index)
     # w2 from the checkpoint's acc_fit: output k weighted by acc(k / f) / 100.
     np.testing.assert_allclose(fusion._w2, force_weights(80, 20.0, -8.0, 80.0))
+    assert fusion._blind_level == 0.7  # from the checkpoint's force_blind_level
     # The log carries what fusion was given, at 2 Hz from t = 0.
     trial.log.close()
     log = read_signal_log(tmp_path / "signals.lcm")
