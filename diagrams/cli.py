@@ -124,13 +124,26 @@ def _make_parser() -> argparse.ArgumentParser:
                              help="stop training after this many seconds (default 25 min)")
 
     calibrate = commands.add_parser(
-        "calibrate", help="fit a checkpoint's progress-bar calibration on its val split"
+        "calibrate", help="fit a checkpoint's progress-bar calibration (val split or trials)"
     )
     calibrate_kinds = calibrate.add_subparsers(dest="network", metavar="WHAT", required=True)
     calibrate_image = calibrate_kinds.add_parser(
         "image", help="reading -> completion table (perception.bar_calibration), in place"
     )
     _add_image_net_arguments(calibrate_image)
+    calibrate_image.add_argument(
+        "--truth", choices=("quarters", "continuous"), default="quarters",
+        help="quarters: the dataset's val masks; continuous: the specimen's truth on "
+        "oracle trials with the camera on (diagrams/calibration.py)")
+    calibrate_image.add_argument("--trials", type=int, default=4,
+                                 help="continuous: oracle trials (seeds 3000+)")
+    calibrate_image.add_argument("--first-seed", type=int, default=3000)
+    calibrate_image.add_argument("--frame-period", type=float, default=2.0,
+                                 help="continuous: seconds between sampled frames")
+    calibrate_image.add_argument("--workers", type=int, default=2)
+    calibrate_image.add_argument("--set", dest="overrides", metavar="KEY=VALUE",
+                                 action="append", default=[],
+                                 help="continuous: scenario override for every trial")
 
     evaluate = commands.add_parser("evaluate", help="evaluate a perception network")
     evaluate_kinds = evaluate.add_subparsers(dest="network", metavar="WHAT", required=True)
@@ -441,6 +454,22 @@ def write_model_card(
 
 def _calibrate(args: argparse.Namespace) -> int:
     data, weights = _network_paths(args, "image", args.weights)
+    if args.truth == "continuous":
+        if _report_missing(weights):
+            return EXIT_USAGE
+        from craniodrill.diagrams.calibration import calibrate_on_trials
+
+        try:
+            table = calibrate_on_trials(weights, args.kind, trials=args.trials,
+                                        first_seed=args.first_seed,
+                                        frame_period_s=args.frame_period, workers=args.workers,
+                                        overrides=tuple(args.overrides))
+        except ValueError as error:
+            print(f"craniodrill: {error}", file=sys.stderr)
+            return EXIT_USAGE
+        _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate")
+        print(json.dumps({"weights": str(weights), **table}, indent=1))
+        return 0
     if _report_missing(data / "index.json", weights):
         return EXIT_USAGE
     from craniodrill.perception.image_training import calibrate_checkpoint

@@ -226,6 +226,21 @@ class ImageCompletion(LeafSystem):
         seen = self._state(context)
         return heatmap_overlay(seen.rgb, seen.completion, seen.box)
 
+    @property
+    def bar_xy(self) -> np.ndarray:
+        """The m progress-bar points' xy in F_R (m, 2), m."""
+        return self._bar_xy
+
+    def raw_reading(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network's bar readings of ``frame`` before calibration and gain (m,), and
+        which points its drill map covers (m,): what ``perception.bar_calibration`` maps
+        to completion (``diagrams.calibration`` fits it against the specimen's truth)."""
+        prediction = self._predict(frame)
+        if prediction.box_px is None:
+            return np.zeros(self._m), np.ones(self._m, bool)
+        return read_progress_bar(prediction.completion_full, prediction.drill_full,
+                                 self._samples_px)
+
     def _update(self, context: Context, state: State) -> EventStatus:
         previous = self._state(context)
         frame = self._rgb.Eval(context)

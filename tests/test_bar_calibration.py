@@ -2,6 +2,7 @@
 and fitting it into a checkpoint."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -79,3 +80,35 @@ def test_reading_a_half_drilled_ring():
     right = np.cos(phi) > 0.2
     assert np.all(reading[left] == 1.0) and np.all(reading[right] == 0.5)
     assert not covered.any()
+
+
+def test_calibration_on_an_oracle_trial_against_the_continuous_truth(tmp_path):
+    """A short oracle trial with the camera on (seed 3000, 110 s: the groove reaches
+    about 0.8 where the drill started): the shipped egg network's raw readings against
+    the specimen's continuous truth, fitted into a copy of the checkpoint."""
+    import shutil
+
+    import torch
+
+    from craniodrill.diagrams.calibration import calibrate_on_trials, record_calibration_pairs
+    from craniodrill.models import MODELS_DIR
+
+    weights = tmp_path / "image_net_egg.pt"
+    shutil.copy(MODELS_DIR / "image_net_egg.pt", weights)
+    pairs = record_calibration_pairs("egg", 3000, str(weights), 2.0, 110.0)
+    reading, truth = pairs["reading"], pairs["truth"]
+    assert reading.shape == truth.shape and reading.size > 500
+    assert np.all((reading >= 0) & (reading <= 1)) and np.all((truth >= 0) & (truth <= 1))
+    # Untouched shell reads near 0; the readings follow the truth where it is cut.
+    assert reading[truth < 0.02].mean() < 0.05
+    cut = truth > 0.1
+    assert cut.sum() > 50 and np.corrcoef(reading[cut], truth[cut])[0, 1] > 0.8
+
+    with pytest.raises(ValueError, match="--trials"):
+        calibrate_on_trials(weights, "egg", trials=0)
+    table = calibrate_on_trials(weights, "egg", trials=1, max_time_s=110.0, workers=1,
+                                progress=False)
+    assert table["truth"] == "continuous" and table["n_pairs"] == reading.size
+    assert np.all(np.diff(table["completion"]) >= 0) and table["mae_after"] <= table["mae_before"]
+    stored = torch.load(str(weights), map_location="cpu", weights_only=True)["metadata"]
+    assert stored["bar_calibration"]["reading"] == table["reading"]
