@@ -67,3 +67,25 @@ def test_shipped_force_lstm_beats_the_accuracy_bar_on_held_out_rows(kind):
     assert accuracy[0] >= best_constant + 5.0
     # Nearer predictions are the better ones, as in the paper's curve.
     assert accuracy[:10].mean() >= accuracy[-10:].mean()
+
+
+def test_full_system_egg_trial_succeeds(tmp_path):
+    """The default egg drilled by the full system (shipped image network and force LSTM,
+    the paper's fusion rule) at image gain 1.0: it stops itself with the cut complete and
+    the membrane intact. (At the default gain 1.1 this egg under-drills, and other seeds
+    fail at either gain: README, Force-based completion and fusion.)"""
+    from craniodrill.diagrams.scenario import load_scenario
+    from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
+    from craniodrill.hardware.log_reader import read_signal_log
+
+    scenario = load_scenario(overrides=[
+        "simulation.progress=false", "perception.mode=image_force",
+        "perception.image_completion_gain=1.0", "perception.image_threads=1"])
+    summary = run_trial(scenario, out_dir=tmp_path)
+    assert summary["perception_mode"] == "image_force"
+    assert summary["stop_reason"] == "completed", summary
+    assert summary["outcome"] == "success", summary
+    assert not summary["membrane_ruptured"]
+    assert summary["max_membrane_depth_um"] < 1e6 * scenario.specimen.egg.membrane_rupture_depth
+    log = read_signal_log(tmp_path / SIGNAL_LOG)
+    assert log["c_force_valid"][1][-1, 0] == 1.0  # the force branch was in the loop
