@@ -87,7 +87,7 @@ def calibrate_on_trials(
     checkpoint (``bar_calibration``, with ``"truth": "continuous"``); returns the table."""
     from craniodrill.diagrams.dataset import run_trial_jobs
     from craniodrill.perception.bar_calibration import apply_bar_calibration, fit_bar_calibration
-    from craniodrill.perception.image_training import load_image_net, save_checkpoint_atomic
+    from craniodrill.perception.image_training import store_bar_calibration
 
     if kind not in ("egg", "mouse"):
         raise ValueError(f"calibrate: --kind must be egg or mouse, got {kind!r}")
@@ -114,10 +114,5 @@ def calibrate_on_trials(
         "mae_before": float(np.mean(np.abs(readings - truths))),
         "mae_after": float(np.mean(np.abs(calibrated - truths))),
     })
-    model = load_image_net(weights)
-    import torch
-
-    checkpoint = torch.load(str(weights), map_location="cpu", weights_only=True)
-    save_checkpoint_atomic(checkpoint["state_dict"], weights,
-                           {**model.metadata, "bar_calibration": table})
+    store_bar_calibration(weights, table)
     return table

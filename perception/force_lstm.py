@@ -721,6 +721,12 @@ def accuracy_curve(
 COMPLETION_BINS = (0.0, 0.3, 0.6, 0.9, 1.0)
 
 
+def _in_bins(values: np.ndarray, edges: tuple[float, ...]):
+    """(lo, hi, mask of ``values`` in [lo, hi)) for each bin, the last one closed."""
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        yield lo, hi, (values >= lo) & ((values < hi) | (hi == edges[-1]) & (values <= hi))
+
+
 def errors_by_completion(
     predicted: np.ndarray, targets: np.ndarray, tolerance: float,
     edges: tuple[float, ...] = COMPLETION_BINS,
@@ -730,8 +736,7 @@ def errors_by_completion(
     ``tolerance`` (%). Fusion cares most about the top bin: points that are through."""
     predicted, targets = np.asarray(predicted).ravel(), np.asarray(targets).ravel()
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        inside = (targets >= lo) & ((targets < hi) | (hi == edges[-1]) & (targets <= hi))
+    for lo, hi, inside in _in_bins(targets, edges):
         error = predicted[inside] - targets[inside]
         rows.append({
             "lo": lo, "hi": hi, "share": float(inside.mean()) if targets.size else 0.0,
@@ -756,9 +761,7 @@ def signals_by_completion(
     completion, force_z = rows[:, 7], rows[:, 2]
     in_plane, v_z = np.hypot(rows[:, 0], rows[:, 1]), rows[:, 6]
     table = []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        inside = (completion >= lo) & ((completion < hi) | (hi == edges[-1])
-                                       & (completion <= hi))
+    for lo, hi, inside in _in_bins(completion, edges):
         some = bool(inside.any())
         table.append({
             "lo": lo, "hi": hi, "share": float(inside.mean()) if len(rows) else 0.0,

@@ -578,11 +578,15 @@ def calibrate_checkpoint(path: str | Path, dataset_dir: str | Path, split: str =
         "mae_before": float(np.mean(np.abs(readings - completions))),
         "mae_after": float(np.mean(np.abs(calibrated - completions))),
     })
-    metadata = dict(model.metadata)
-    metadata["bar_calibration"] = table
-    checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
-    save_checkpoint_atomic(checkpoint["state_dict"], path, metadata)
+    store_bar_calibration(path, table)
     return table
+
+
+def store_bar_calibration(path: str | Path, table: dict) -> None:
+    """Replaces the checkpoint's ``bar_calibration`` metadata by ``table``, in place."""
+    checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
+    save_checkpoint_atomic(checkpoint["state_dict"], path,
+                           {**checkpoint["metadata"], "bar_calibration": table})
 
 
 def save_checkpoint_atomic(state_dict: dict, path: str | Path, metadata: dict) -> None:
