@@ -377,6 +377,13 @@ def _train_force(args: argparse.Namespace) -> int:
     data, out = _force_paths(args)
     if any(_no_dataset(folder, "force", args.kind) for folder in data):
         return EXIT_USAGE
+    for folder in data:
+        index = json.loads((folder / "index.json").read_text())
+        if index.get("complete") is False:
+            wanted = index.get("recorded_with", {}).get("trials", "?")
+            print(f"craniodrill: warning: {folder / 'index.json'}: {len(index['trials'])} of "
+                  f"{wanted} trials recorded (an interrupted recording; the same `dataset "
+                  f"force` command finishes it)", file=sys.stderr)
     from craniodrill.perception.force_lstm import (
         ForceTrainingConfig,
         accuracy_curve,

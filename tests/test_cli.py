@@ -97,16 +97,27 @@ def test_train_and_evaluate_force_on_two_dataset_folders(tmp_path):
         "trials": 3, "first_seed": 0, "mode": "image", "max_time_s": 600.0,
         "overrides": ["planner.stop_level=0.95"]})
     second = _tiny_force_dataset(tmp_path / "b", 100)
+    index = json.loads((second / "index.json").read_text())
+    (second / "index.json").write_text(json.dumps({
+        **index, "complete": False, "recorded_with": {
+            "trials": 5, "first_seed": 100, "mode": "image", "max_time_s": 600.0,
+            "overrides": []}}))
     weights = tmp_path / "lstm.pt"
-    _run("train", "force", "--kind", "egg", "--data", str(first), str(second),
-         "--out", str(weights), "--steps", "2")
+    trained = _run("train", "force", "--kind", "egg", "--data", str(first), str(second),
+                   "--out", str(weights), "--steps", "2")
+    # An interrupted recording is used, with a one-line warning that names it.
+    warnings = [line for line in trained.stderr.splitlines() if "warning" in line]
+    assert warnings == [f"craniodrill: warning: {second / 'index.json'}: 3 of 5 trials "
+                        "recorded (an interrupted recording; the same `dataset force` "
+                        "command finishes it)"]
     card = json.loads(weights.with_suffix(".json").read_text())
     assert card["dataset_counts"] == {"train": 2, "val": 2, "test": 2}
     assert card["dataset_dir"] == [str(first), str(second)]
     assert card["reproduce"][0] == (
         f"craniodrill dataset force --kind egg --trials 3 --first-seed 0 --mode image "
         f"--max-time 600.0 --out {first} --set planner.stop_level=0.95")
-    assert card["reproduce"][1].startswith("craniodrill train force --kind egg --data")
+    assert card["reproduce"][1].startswith("craniodrill dataset force --kind egg --trials 5")
+    assert card["reproduce"][2].startswith("craniodrill train force --kind egg --data")
     result = _run("evaluate", "force", "--kind", "egg", "--data", str(first), str(second),
                   "--weights", str(weights), "--out", str(tmp_path / "eval"))
     evaluation = json.loads((tmp_path / "eval" / "force_eval.json").read_text())
