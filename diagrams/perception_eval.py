@@ -26,6 +26,7 @@ The numbers measure the software against its own specimen and camera models.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import json
 import statistics
@@ -144,6 +145,9 @@ def evaluate_perception(
             for image, fused in zip(report["image_only"]["mape"].values(),
                                     report["image_force"]["mape"].values(), strict=True)
         ),
+        # One run scores both rows, so the loop's outcomes are those of image + force.
+        "closed_loop_outcomes": dict(sorted(collections.Counter(
+            r["outcome"] for r in results).items())),
         "trials": results,
         "overrides": list(overrides),
         "note": "simulated: held-out closed-loop trials of the project's specimen, camera "
@@ -173,4 +177,8 @@ def markdown_table(report: dict) -> str:
         fps = f"{row['fps']:.0f}" if row["fps"] else "-"
         mape = [f"{row['mape'][k]:.2f}" if row["mape"][k] is not None else "-" for k in keys]
         lines.append(f"| {label} | " + " | ".join(mape) + f" | {fps} |")
+    outcomes = report.get("closed_loop_outcomes")
+    if outcomes:
+        lines += ["", "Closed-loop outcomes of these trials (fusion in the loop): " + ", ".join(
+            f"{name} {count}" for name, count in outcomes.items())]
     return "\n".join(lines) + "\n"

@@ -29,6 +29,10 @@ def test_markdown_table_shows_missing_values_as_dashes():
     table = markdown_table(report)
     assert "| image only | 12.35 | - | 140 |" in table
     assert "| image + force | 10.00 | - | - |" in table
+    assert "outcomes" not in table
+    report["closed_loop_outcomes"] = {"success": 1, "under_drill": 3}
+    assert markdown_table(report).endswith(
+        "Closed-loop outcomes of these trials (fusion in the loop): success 1, under_drill 3\n")
 
 
 def test_evaluate_perception_runs_a_held_out_trial(tmp_path):
@@ -49,5 +53,6 @@ def test_evaluate_perception_runs_a_held_out_trial(tmp_path):
         assert report[name]["fps"] > 0
     assert report["image_force"]["fps"] < report["image_only"]["fps"]
     assert [t["samples"] > 0 for t in report["trials"]] == [True, True]
+    assert sum(report["closed_loop_outcomes"].values()) == 2
     assert (tmp_path / "original" / "egg_9000" / "signals.lcm").is_file()
     assert "| image + force |" in (tmp_path / "perception_eval.md").read_text()
