@@ -303,23 +303,19 @@ _NETWORK_FILES = {"image": ("dataset_image", "image_net"), "force": ("dataset_fo
 
 def _network_paths(
     args: argparse.Namespace, network: str, weights: str | None
-) -> tuple[Path, Path]:
+) -> tuple[Path | list[Path], Path]:
     """The dataset folder (``--data`` or ``runs/<dataset>_<kind>``) and the checkpoint
-    (``weights`` or ``models/<network>_<kind>.pt``) of an ``image`` or ``force`` command."""
+    (``weights`` or ``models/<network>_<kind>.pt``) of an ``image`` or ``force`` command;
+    ``force`` takes one or more folders, so its data is a list."""
     from craniodrill.models import MODELS_DIR
 
     dataset, checkpoint = _NETWORK_FILES[network]
-    data = Path(args.data or f"runs/{dataset}_{args.kind}")
+    default = f"runs/{dataset}_{args.kind}"
+    if network == "force":
+        data: Path | list[Path] = [Path(folder) for folder in (args.data or [default])]
+    else:
+        data = Path(args.data or default)
     return data, Path(weights or MODELS_DIR / f"{checkpoint}_{args.kind}.pt")
-
-
-def _force_paths(args: argparse.Namespace) -> tuple[list[Path], Path]:
-    """The force dataset folders (``--data``, one or more, or runs/dataset_force_<kind>)
-    and the checkpoint of a ``force`` command."""
-    from craniodrill.models import MODELS_DIR
-
-    folders = [Path(folder) for folder in (args.data or [f"runs/dataset_force_{args.kind}"])]
-    return folders, Path(args.weights or MODELS_DIR / f"force_lstm_{args.kind}.pt")
 
 
 def _report_missing(*paths: Path) -> bool:
@@ -374,7 +370,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _train_force(args: argparse.Namespace) -> int:
-    data, out = _force_paths(args)
+    data, out = _network_paths(args, "force", args.weights)
     if any(_no_dataset(folder, "force", args.kind) for folder in data):
         return EXIT_USAGE
     for folder in data:
@@ -511,7 +507,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _evaluate_force(args: argparse.Namespace) -> int:
-    data, weights = _force_paths(args)
+    data, weights = _network_paths(args, "force", args.weights)
     if _report_missing(*(folder / "index.json" for folder in data), weights):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
