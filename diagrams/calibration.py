@@ -40,6 +40,7 @@ def record_calibration_pairs(
     from craniodrill.diagrams.scenario import load_scenario
     from craniodrill.diagrams.sweep import seeded_overrides
     from craniodrill.diagrams.trial import run_trial
+    from craniodrill.systems.oracle_completion import occluded, progress_bar_indices
 
     base = [*seeded_overrides(kind, seed), f"simulation.max_time_s={max_time_s}",
             "simulation.progress=false", "simulation.log_lcm=false",
@@ -47,7 +48,7 @@ def record_calibration_pairs(
     scenario = load_scenario(overrides=[*base, "perception.camera_in_oracle=true"])
     reader = make_image_completion(load_scenario(overrides=[*base, "perception.mode=image"]))
     planner = scenario.planner
-    bar_index = np.arange(planner.m) * (planner.n // planner.m)
+    bar_index = progress_bar_indices(planner.n, planner.m)
     bar_xy = reader.bar_xy
     radius = scenario.perception.image_occlusion_radius
     readings, truths = [], []
@@ -67,7 +68,7 @@ def record_calibration_pairs(
         tip = trial.station.GetOutputPort("arm.tool_pose").Eval(
             trial.station.GetMyContextFromRoot(root)).translation()
         reading, covered = reader.raw_reading(frame)
-        visible = ~covered & (np.hypot(*(bar_xy - tip[:2]).T) >= radius)
+        visible = ~covered & ~occluded(bar_xy, tip[:2], radius)
         readings.append(reading[visible])
         truths.append(truth[visible])
 
