@@ -122,10 +122,44 @@ class SimulationConfig:
     log_lcm: bool = True  # write the run's signals as an LCM log next to the summary
 
 
+# LCM's default multicast group, kept on this host (ttl=0): the lab widens it on purpose.
+HOST_LOCAL_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
+
+
 @dc.dataclass
 class LcmConfig:
-    url: str = "memq://"  # LCM URL of the hardware station (udpm://...?ttl=0 in the lab)
+    url: str = HOST_LOCAL_LCM_URL  # LCM URL of the hardware diagram and the emulator
     channel_suffix: str = ""  # appended to every channel name
+
+
+@dc.dataclass
+class HardwareConfig:
+    """The hardware diagram (``craniodrill hardware``) and its emulator (``sim-driver``)."""
+
+    # lcm: frames arrive as lcmt_image_array on CAMERA (capture runs in its own process);
+    # capture: OpenCV VideoCapture in this process on `capture_device`.
+    camera_source: str = "lcm"
+    # A device index ("0"), a video file, or a GStreamer pipeline (contains "!").
+    capture_device: str = "0"
+    camera_rate_hz: float = 30.0  # lab camera (and emulator) frame rate, Hz
+    # How the emulator (and a capture process) packs CAMERA frames: jpeg | zlib | none.
+    # Raw frames (0.9 MB at 640 x 480) overrun UDP receive buffers at 30 Hz.
+    camera_compression: str = "jpeg"
+    camera_jpeg_quality: int = 95
+    arm_status_rate_hz: float = 200.0  # emulator's ARM8_STATUS rate (the lab's: >= 100), Hz
+    command_rate_hz: float = 200.0  # ARM8_COMMAND rate, Hz
+    status_rate_hz: float = 10.0  # DRILL_STATUS rate, Hz
+    startup_timeout_s: float = 5.0  # wait this long for the first ARM8_STATUS, s
+    startup_grace_s: float = 2.0  # inputs may be missing this long after the start, s
+    monitor_rate_hz: float = 200.0  # input validation rate, Hz
+    arm_stale_after_s: float = 0.1  # no new arm status this long -> protective stop, s
+    force_stale_after_s: float = 0.1  # no new force sample this long -> protective stop, s
+    camera_lost_after_s: float = 0.5  # no new frame this long -> protective stop, s
+    # Velocity limit of the command gate, as a fraction of the model's joint limits: the
+    # last check before ARM8_COMMAND (the IK plans within ik.velocity_scale of them).
+    command_velocity_fraction: float = 0.8
+    log_camera_every: int = 30  # the all-channel log keeps one CAMERA frame in this many
+    jog_step_m: float = 0.0001  # `craniodrill jog`: one key press moves the tip this far, m
 
 
 @dc.dataclass
@@ -140,6 +174,7 @@ class Scenario:
     ik: IkConfig = dc.field(default_factory=IkConfig)
     supervisor: SupervisorConfig = dc.field(default_factory=SupervisorConfig)
     lcm: LcmConfig = dc.field(default_factory=LcmConfig)
+    hardware: HardwareConfig = dc.field(default_factory=HardwareConfig)
 
 
 # Keys whose values come from a fixed set.
@@ -147,6 +182,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "specimen.kind": ("egg", "mouse"),
     "perception.mode": ("image", "image_force", "oracle"),
     "planner.plane_fit_heights": ("current", "first_touch"),
+    "hardware.camera_source": ("lcm", "capture"),
+    "hardware.camera_compression": ("jpeg", "zlib", "none"),
 }
 
 

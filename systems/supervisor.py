@@ -36,6 +36,10 @@ REASONS = (
     "stale_arm",
     "e_stop",
     "ik_failure",
+    # The hardware station's input monitor (craniodrill.hardware.monitor).
+    "arm_status_invalid",
+    "arm_time_backwards",
+    "camera_lost",
 )
 REASON_INDEX = {name: index for index, name in enumerate(REASONS)}
 
@@ -84,6 +88,7 @@ class Supervisor(LeafSystem):
         - force
         - e_stop
         - ik_status
+        - fault
         output_ports:
         - q_cmd
         - status
@@ -92,9 +97,11 @@ class Supervisor(LeafSystem):
     Inputs: ``c`` (n, completion in [0, 1]); ``q_cmd_ik`` (8, rad | m, the IK's
     command); ``q`` (8, measured); ``tip_pose`` (abstract RigidTransform X_R_tip);
     ``force`` (3, N, on the specimen in F_R); ``e_stop`` (1, > 0.5 = stop);
-    ``ik_status`` (first element 1 = solved). Outputs: ``q_cmd`` (8, the gated command);
-    ``status`` (4: mode, reason index into ``REASONS``, progress = fraction of points
-    at ``stop_level``, time drilling ended or NaN); ``ik_enable`` (1: 1 while drilling).
+    ``ik_status`` (first element 1 = solved); ``fault`` (1, optional: a reason index into
+    ``REASONS`` from the hardware station's input monitor, 0 = none). Outputs:
+    ``q_cmd`` (8, the gated command); ``status`` (4: mode, reason index into
+    ``REASONS``, progress = fraction of points at ``stop_level``, time drilling ended or
+    NaN); ``ik_enable`` (1: 1 while drilling).
 
     ``retract_posture(q, distance)`` (a callable) gives the joint posture that backs the
     tip ``distance`` along its tool axis from posture ``q``; it runs once per trial.
@@ -127,6 +134,7 @@ class Supervisor(LeafSystem):
         self._force = self.DeclareVectorInputPort("force", 3)
         self._e_stop = self.DeclareVectorInputPort("e_stop", 1)
         self._ik_status = self.DeclareVectorInputPort("ik_status", ik_status_size)
+        self._fault = self.DeclareVectorInputPort("fault", 1)
         # Discrete state: [mode, reason, progress, stop_time, ik_failures,
         #                  force_changed_at, q_changed_at, spare]
         #                 + q_stop (8) + q_goal (8) + last force (3) + last q (8).
@@ -200,6 +208,10 @@ class Supervisor(LeafSystem):
         t = context.get_time()
         if self._e_stop.Eval(context)[0] > 0.5:
             return "e_stop"
+        if self._fault.HasValue(context):
+            fault = int(round(self._fault.Eval(context)[0]))
+            if 0 < fault < len(REASONS):
+                return REASONS[fault]
         if not (np.all(np.isfinite(c)) and np.all(np.isfinite(q)) and np.all(np.isfinite(force))):
             return "non_finite_input"
         if np.linalg.norm(force) > config.force_limit:
