@@ -48,6 +48,35 @@ def _make_parser() -> argparse.ArgumentParser:
                          help="output file: .svg, .png or .dot")
     inspect.add_argument("--depth", type=int, default=2, help="subsystem depth to draw")
 
+    hardware = commands.add_parser(
+        "hardware", help="run a trial on the lab's arm over LCM (real time)")
+    _add_scenario_arguments(hardware)
+    hardware.add_argument("--lcm-url", metavar="URL", default=None,
+                          help="LCM URL (default lcm.url: udpm://239.255.76.67:7667?ttl=0)")
+    hardware.add_argument("--dry-run", action="store_true",
+                          help="run perception and planner but never command motion: the "
+                          "arm holds the posture measured at start-up")
+    hardware.add_argument("--out", metavar="DIR", default="runs/hardware",
+                          help="output folder for summary.json and the all-channel LCM log")
+
+    sim_driver = commands.add_parser(
+        "sim-driver", help="the LCM hardware emulator: simulated arm, specimen, force sensor "
+        "and camera behind the lab's channels (real time)")
+    _add_scenario_arguments(sim_driver)
+    sim_driver.add_argument("--lcm-url", metavar="URL", default=None,
+                            help="LCM URL (default lcm.url)")
+    sim_driver.add_argument("--out", metavar="DIR", default="runs/sim_driver",
+                            help="output folder for the ground-truth summary.json")
+
+    jog = commands.add_parser(
+        "jog", help="jog the drill tip from the keyboard in tool-frame steps (over LCM)")
+    _add_scenario_arguments(jog)
+    jog.add_argument("--lcm-url", metavar="URL", default=None, help="LCM URL (default lcm.url)")
+
+    commands.add_parser(  # main() hands its arguments to the publisher's own parser
+        "force-publisher", add_help=False,
+        help="the Raspberry Pi force publisher (see `craniodrill force-publisher --help`)")
+
     benchmark = commands.add_parser(
         "benchmark", help="speed and accuracy figures as JSON (benchmark.json)"
     )
@@ -205,6 +234,11 @@ def _add_force_lstm_arguments(parser: argparse.ArgumentParser, weights_flag: str
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["force-publisher"]:  # its own parser (the Pi runs it without this CLI)
+        from craniodrill.hardware.force_publisher import main as publisher_main
+
+        return publisher_main(argv[1:])
     args = _make_parser().parse_args(argv)
     try:
         return _COMMANDS[args.command](args)
@@ -243,6 +277,43 @@ def _inspect(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     print(path)
     return 0
+
+
+def _hardware(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.hardware_trial import HardwareError, run_hardware
+    from craniodrill.hardware.video_capture import CaptureError
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    try:
+        summary = run_hardware(scenario, args.lcm_url, dry_run=args.dry_run,
+                               out_dir=Path(args.out))
+    except (HardwareError, CaptureError) as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _sim_driver(args: argparse.Namespace) -> int:
+    from craniodrill.hardware.emulator import run_emulator
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    print(json.dumps(run_emulator(scenario, args.lcm_url, Path(args.out)), indent=2))
+    return 0
+
+
+def _jog(args: argparse.Namespace) -> int:
+    from pydrake.lcm import DrakeLcm
+
+    from craniodrill.diagrams.hardware_trial import HardwareError
+    from craniodrill.hardware.jog import run_jog
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    try:
+        return run_jog(scenario, DrakeLcm(args.lcm_url or scenario.lcm.url))
+    except HardwareError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return 1
 
 
 def _benchmark(args: argparse.Namespace) -> int:
@@ -583,6 +654,9 @@ def _scenario(args: argparse.Namespace) -> int:
 _COMMANDS = {
     "simulate": _simulate,
     "inspect": _inspect,
+    "hardware": _hardware,
+    "sim-driver": _sim_driver,
+    "jog": _jog,
     "benchmark": _benchmark,
     "sweep": _sweep,
     "dataset": _dataset,

@@ -11,6 +11,9 @@ is outside it — the simulated or the hardware station and, in simulation, the 
     specimen.completion_true                                     (perception.mode oracle)
     camera.rgb_image                                             (image modes)
     e_stop                                                       (optional; default 0)
+    fault                                                        (optional: hardware)
+    camera.tool_pose, force_sensor.tool_pose    (optional: the tip pose at each sample's
+                                                 own timestamp; default arm.tool_pose)
 
 Any block can be replaced without editing this builder: ``replace={"image_completion":
 MyEstimator(...)}`` uses your system instead, as long as it has the same port names.
@@ -269,14 +272,16 @@ def add_controller(
         name = image_completion.get_input_port(port_index).get_name()
         source = {
             "completion_true": "specimen.completion_true",
-            "tip_pose": "arm.tool_pose",
+            # The tip where the frame was taken, where a station aligns by timestamp.
+            "tip_pose": "camera.tool_pose" if "camera.tool_pose" in sources else "arm.tool_pose",
             "rgb_image": "camera.rgb_image",
         }.get(name, name)
         connect(external(source), image_completion, name)
     connect(image_completion.GetOutputPort("c_image"), fusion, "c_image")
     if force_completion is not None:
         connect(external("force_sensor.force"), force_completion, "force")
-        connect(external("arm.tool_pose"), force_completion, "tip_pose")
+        connect(external("force_sensor.tool_pose" if "force_sensor.tool_pose" in sources
+                         else "arm.tool_pose"), force_completion, "tip_pose")
         for port in ("c_force", "c_force_valid", "drill_index"):
             connect(force_completion.GetOutputPort(port), fusion, port)
     connect(fusion.GetOutputPort("c"), plane_fit, "c")
@@ -293,6 +298,8 @@ def add_controller(
     connect(external("arm.tool_pose"), supervisor, "tip_pose")
     connect(external("force_sensor.force"), supervisor, "force")
     connect(ik.GetOutputPort("ik_status"), supervisor, "ik_status")
+    if "fault" in sources:  # the hardware station's input monitor
+        connect(sources["fault"], supervisor, "fault")
     if "e_stop" in sources:
         connect(sources["e_stop"], supervisor, "e_stop")
     else:

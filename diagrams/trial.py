@@ -21,7 +21,6 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder, OutputPort, System
-from pydrake.systems.primitives import ConstantVectorSource
 from tqdm import tqdm
 
 from craniodrill.diagrams.controller import Controller, TrialStart, add_controller
@@ -81,15 +80,17 @@ def build_trial(
     the controller (fault injection, filters) and returns the sources to use."""
     builder = DiagramBuilder()
     if hardware:
-        # The hardware controller (start from the jogged pose, image perception) arrives
-        # with the hardware issue; until then the hardware diagram holds home.
-        station = builder.AddSystem(make_station(scenario, hardware=True))
-        q_home = home_posture(scenario)
-        command = builder.AddNamedSystem("home_command", ConstantVectorSource(q_home))
-        builder.Connect(command.get_output_port(), station.GetInputPort("arm.position_commanded"))
-        diagram = builder.Build()
-        diagram.set_name("craniodrill")
-        return TrialDiagram(diagram, station, None, None, TrialStart(q_home, np.nan))
+        # The lab's diagram, drawn or composed without the lab: on memq://, started from
+        # the posture the emulator's operator would have jogged to.
+        from pydrake.lcm import DrakeLcm
+
+        from craniodrill.diagrams.hardware_trial import build_hardware_trial
+
+        if scenario.perception.mode == "oracle":  # the lab has no ground truth
+            scenario = dc.replace(scenario, perception=dc.replace(scenario.perception,
+                                                                  mode="image_force"))
+        start = trial_start(scenario, make_specimen_model(scenario))
+        return build_hardware_trial(scenario, DrakeLcm("memq://"), start.q).trial
 
     model = make_specimen_model(scenario)
     start = trial_start(scenario, model)
@@ -211,15 +212,30 @@ def _simulate(
     stopped_by = {"none": "timeout", "completed": "criterion", "e_stop": "observer"}.get(
         reason, "supervisor"
     )
+    drilling_time = float(status[3]) if np.isfinite(status[3]) else float(root.get_time())
+    return {
+        **ground_truth_summary(scenario, specimen, specimen_context, stopped_by, drilling_time,
+                               float(root.get_time()), wall),
+        "stop_reason": reason,
+        "progress_at_stop": float(status[2]),
+        **_perception_timings(trial),
+    }
+
+
+def ground_truth_summary(
+    scenario: Scenario, specimen, specimen_context: Context, stopped_by: str,
+    drilling_time: float, simulated_time: float, wall_time: float,
+) -> dict:
+    """The summary's ground-truth part (DESIGN.md keys): the outcome judged from the
+    specimen's state as the trial was stopped (``stopped_by``, see ``judge_outcome``)."""
     outcome = specimen.judge_outcome(specimen_context, stopped_by)
     truth = specimen.summary(specimen_context)
-    drilling_time = float(status[3]) if np.isfinite(status[3]) else float(root.get_time())
     return {
         "outcome": outcome,
         "success": outcome == "success",
-        "drilling_time_s": drilling_time,
-        "wall_time_s": wall,
-        "realtime_factor": root.get_time() / wall if wall > 0 else float("inf"),
+        "drilling_time_s": float(drilling_time),
+        "wall_time_s": wall_time,
+        "realtime_factor": simulated_time / wall_time if wall_time > 0 else float("inf"),
         "cut_through_fraction": truth["cut_through_fraction"],
         "max_membrane_depth_um": truth["max_membrane_depth"] * 1e6,
         "specimen": scenario.specimen.kind,
@@ -227,13 +243,10 @@ def _simulate(
         "plane_fit": scenario.planner.plane_fit,
         "seed": scenario.specimen.seed,
         "tilt_deg": scenario.specimen.tilt_deg,
-        "stop_reason": reason,
-        "progress_at_stop": float(status[2]),
-        "simulated_time_s": float(root.get_time()),
+        "simulated_time_s": float(simulated_time),
         "completion_mean": truth["completion_mean"],
         "completion_min": truth["completion_min"],
         "membrane_ruptured": bool(truth["membrane_ruptured"]),
-        **_perception_timings(trial),
         "note": "simulated: measures the software against its own specimen model",
     }
 

@@ -28,12 +28,17 @@ def test_inspect_writes_an_svg_with_the_design_names(tmp_path, hardware):
     assert svg.lstrip().startswith("<?xml") and "<svg" in svg
     for name in ("station", "arm.position_commanded", "arm.position_measured", "arm.tool_pose"):
         assert name in svg
-    if hardware:
-        assert "IiwaStatusReceiver" in svg and "force_sensor.force" in svg
-    else:  # the full closed loop, every block under its DESIGN.md name
-        for name in ("image_completion", "fusion", "plane_fit", "z_planner", "spline", "ik",
-                     "supervisor", "specimen", "force_sensor", "observer"):
-            assert f"name={name}<" in svg or f"name={name}" in svg, name
+    # The full closed loop, every block under its DESIGN.md name, against either station.
+    blocks = ["image_completion", "fusion", "plane_fit", "z_planner", "spline", "ik",
+              "supervisor", "force_sensor"]
+    if hardware:  # the lab's LCM side, with Drake's command sender
+        assert "IiwaCommandSender" in svg and "force_sensor.force" in svg
+        blocks += ["arm.status_receiver", "input_monitor", "arm.command_gate", "drill_status",
+                   "drill_stop"]
+    else:
+        blocks += ["specimen", "observer"]
+    for name in blocks:
+        assert f"name={name}<" in svg or f"name={name}" in svg, name
 
 
 def test_inspect_rejects_an_unknown_format(tmp_path):

@@ -1,0 +1,298 @@
+"""A trial on the lab's arm: the same controller, the hardware station (``craniodrill
+hardware``).
+
+    wait_for_arm_status -> start_from_measured_pose -> make_station(hardware=True)
+        -> add_controller -> DRILL_STATUS / DRILL_STOP -> run in real time
+
+Start-up, as in the paper: the operator jogs the drill near the surface (the lab's
+pendant, or ``craniodrill jog``) so the circle stays in the camera's view; the trial then
+takes the current tip position as the circle's first point (phi = -pi): the centre lies
+one radius along +x of F_R from the tip, every trajectory point starts at the tip's
+height. The controller never sees ground truth, so the summary's outcome is the
+controller's own judgement (``judged_by: controller``); the emulator writes the
+ground-truth outcome on its side.
+
+Every channel is logged as it arrives (``craniodrill.hardware.channel_log``: lcm-logger
+on the lab's multicast URL, ``lcm_all.lcm``; CAMERA frames one in
+``hardware.log_camera_every`` in ``camera.lcm``).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from drake import lcmt_drake_signal, lcmt_iiwa_status
+from pydrake.lcm import DrakeLcm, DrakeLcmInterface
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.lcm import LcmPublisherSystem
+from tqdm import tqdm
+
+from craniodrill.diagrams.controller import TrialStart, add_controller
+from craniodrill.diagrams.scenario import Scenario, ScenarioError
+from craniodrill.diagrams.trial import TrialDiagram
+from craniodrill.diagrams.workcell import NUM_ARM_JOINTS, make_arm_plant, tip_pose
+from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, ChannelLog
+from craniodrill.hardware.drill_status import (
+    DRILL_STATUS_CHANNEL,
+    DRILL_STOP_CHANNEL,
+    STATES,
+    DrillStatusSender,
+    DrillStopListener,
+)
+from craniodrill.hardware.lcm_camera import CAMERA_CHANNEL
+from craniodrill.hardware.station import (
+    ARM_COMMAND_CHANNEL,
+    ARM_STATUS_CHANNEL,
+    FORCE_SENSOR_CHANNEL,
+    make_hardware_station,
+)
+from craniodrill.systems.supervisor import DONE, REASONS
+
+__all__ = ["ALL_CHANNELS_LOG", "HardwareError", "HardwareRun", "run_hardware"]
+LOGGED_CHANNELS = (ARM_STATUS_CHANNEL, ARM_COMMAND_CHANNEL, FORCE_SENSOR_CHANNEL, CAMERA_CHANNEL,
+                   DRILL_STATUS_CHANNEL, DRILL_STOP_CHANNEL)
+
+
+class HardwareError(RuntimeError):
+    """The lab's side is not there or not right; the text names the channel."""
+
+
+def wait_for_arm_status(
+    lcm: DrakeLcmInterface, channel: str, timeout_s: float,
+    pump: Callable[[], None] | None = None,
+) -> lcmt_iiwa_status:
+    """The first good ``lcmt_iiwa_status`` on ``channel`` within ``timeout_s``, or a
+    ``HardwareError`` naming the channel. ``pump`` (tests) advances an in-process
+    emulator between polls."""
+    received: list[bytes] = []
+    listening = [True]  # pydrake subscriptions cannot be cancelled: the handler goes quiet
+
+    def on_status(data: bytes) -> None:
+        if listening[0]:
+            received.append(data)
+
+    lcm.Subscribe(channel, on_status)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if pump is not None:
+                pump()
+            lcm.HandleSubscriptions(10)
+            for data in received:
+                message = lcmt_iiwa_status.decode(data)
+                if message.num_joints != NUM_ARM_JOINTS:
+                    raise HardwareError(
+                        f"{channel}: status has {message.num_joints} joints, the arm has "
+                        f"{NUM_ARM_JOINTS}"
+                    )
+                if np.all(np.isfinite(message.joint_position_measured)):
+                    return message
+            received.clear()
+    finally:
+        listening[0] = False
+    raise HardwareError(
+        f"{channel}: no arm status within {timeout_s:.1f} s on {lcm.get_lcm_url()} "
+        "(is the robot driver or `craniodrill sim-driver` running, with the same URL?)"
+    )
+
+
+def start_from_measured_pose(
+    scenario: Scenario, q_measured: np.ndarray
+) -> tuple[Scenario, TrialStart]:
+    """The scenario with ``planner.center`` set from the measured tip, and the start (see
+    the module docstring)."""
+    tip = tip_pose(make_arm_plant(), np.asarray(q_measured)).translation()
+    radius = 0.5 * scenario.planner.diameter
+    phi_start = -np.pi
+    center = [float(tip[0] - radius * np.cos(phi_start)),
+              float(tip[1] - radius * np.sin(phi_start))]
+    planner = dc.replace(scenario.planner, center=center)
+    start = TrialStart(q=np.asarray(q_measured, dtype=float), z_start=float(tip[2]),
+                       phi_start=phi_start)
+    return dc.replace(scenario, planner=planner), start
+
+
+@dc.dataclass
+class HardwareTrial:
+    trial: TrialDiagram
+    scenario: Scenario
+    stop_listener: DrillStopListener
+    log: ChannelLog | None
+
+
+def build_hardware_trial(
+    scenario: Scenario, lcm: DrakeLcmInterface, q_measured: np.ndarray,
+    dry_run: bool = False, out_dir: Path | None = None, capture=None,
+) -> HardwareTrial:
+    """The hardware diagram: station on ``lcm`` + the controller started from
+    ``q_measured`` + DRILL_STATUS / DRILL_STOP (+ the all-channel log in ``out_dir``)."""
+    if scenario.perception.mode == "oracle":
+        raise ScenarioError(
+            "perception.mode: oracle reads the specimen's ground truth, which the lab does "
+            "not have; use image or image_force"
+        )
+    scenario, start = start_from_measured_pose(scenario, q_measured)
+    # Freshness of the lab's inputs is judged from their timestamps by the station's
+    # input monitor; a resting arm's encoders may read the same value for seconds.
+    scenario = dc.replace(scenario, supervisor=dc.replace(scenario.supervisor,
+                                                          stale_after=np.inf))
+    suffix = scenario.lcm.channel_suffix
+    builder = DiagramBuilder()
+    station = builder.AddSystem(make_hardware_station(
+        scenario, lcm, q_initial=start.q, dry_run=dry_run, capture=capture))
+    stop = builder.AddNamedSystem("drill_stop", DrillStopListener(lcm, DRILL_STOP_CHANNEL + suffix))
+    sources = {
+        name: station.GetOutputPort(name)
+        for name in ("arm.position_measured", "arm.tool_pose", "force_sensor.force",
+                     "camera.rgb_image", "camera.tool_pose", "force_sensor.tool_pose")
+    }
+    sources["e_stop"] = stop.GetOutputPort("e_stop")
+    sources["fault"] = station.GetOutputPort("station.fault")
+    controller = add_controller(builder, scenario, sources, start)
+    builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
+    sender = builder.AddNamedSystem("drill_status", DrillStatusSender(scenario.planner.n))
+    builder.Connect(controller["supervisor"].GetOutputPort("status"), sender.GetInputPort("status"))
+    builder.Connect(controller["fusion"].GetOutputPort("c"), sender.GetInputPort("c"))
+    builder.Connect(station.GetOutputPort("station.skew"), sender.GetInputPort("skew"))
+    publisher = builder.AddNamedSystem(
+        "drill_status.publisher",
+        LcmPublisherSystem.Make(DRILL_STATUS_CHANNEL + suffix, lcmt_drake_signal, lcm,
+                                publish_period=1.0 / scenario.hardware.status_rate_hz),
+    )
+    builder.Connect(sender.get_output_port(0), publisher.get_input_port())
+    log = None
+    if out_dir is not None:
+        log = ChannelLog(lcm, out_dir, tuple(name + suffix for name in LOGGED_CHANNELS),
+                         CAMERA_CHANNEL + suffix, scenario.hardware.log_camera_every)
+    diagram = builder.Build()
+    diagram.set_name("craniodrill_hardware")
+    return HardwareTrial(TrialDiagram(diagram, station, controller, None, start), scenario,
+                         stop, log)
+
+
+class HardwareRun:
+    """Steps the hardware diagram: ``step_to(t)``; ``finished`` once the supervisor is
+    done; ``summary()`` is the controller's judgement."""
+
+    def __init__(self, scenario: Scenario, lcm: DrakeLcmInterface, dry_run: bool = False,
+                 out_dir: Path | None = None, realtime: bool = False,
+                 pump: Callable[[], None] | None = None, capture=None):
+        suffix = scenario.lcm.channel_suffix
+        first = wait_for_arm_status(lcm, ARM_STATUS_CHANNEL + suffix,
+                                    scenario.hardware.startup_timeout_s, pump)
+        self.q_start = np.array(first.joint_position_measured)
+        self.dry_run = dry_run
+        self.hardware = build_hardware_trial(scenario, lcm, self.q_start, dry_run, out_dir,
+                                             capture)
+        self.scenario = self.hardware.scenario
+        diagram = self.hardware.trial.diagram
+        self.simulator = Simulator(diagram)
+        if realtime:
+            self.simulator.set_target_realtime_rate(1.0)
+        self.root = self.simulator.get_context()
+        controller = self.hardware.trial.controller
+        self._supervisor = controller["supervisor"]
+        self._status_port = self._supervisor.GetOutputPort("status")
+        self._station = self.hardware.trial.station
+        self.skews: list[np.ndarray] = []
+        self._started = time.perf_counter()
+        self.simulator.Initialize()
+
+    def status(self) -> np.ndarray:
+        return self._status_port.Eval(self._supervisor.GetMyContextFromRoot(self.root))
+
+    def skew(self) -> np.ndarray:
+        return self._station.GetOutputPort("station.skew").Eval(
+            self._station.GetMyContextFromRoot(self.root))
+
+    def step_to(self, t: float) -> None:
+        self.simulator.AdvanceTo(t)
+        self.skews.append(self.skew())
+        if self.hardware.log is not None:
+            self.hardware.log.flush()
+
+    @property
+    def finished(self) -> bool:
+        return int(self.status()[0]) == DONE
+
+    def close(self) -> None:
+        if self.hardware.log is not None:
+            self.hardware.log.close()
+
+    def summary(self) -> dict:
+        status = self.status()
+        reason = REASONS[int(status[1])]
+        outcome = {"none": "timeout", "completed": "criterion_met", "e_stop": "stopped"}.get(
+            reason, "protective_stop")
+        wall = time.perf_counter() - self._started
+        skews = np.array(self.skews) if self.skews else np.full((1, 2), np.nan)
+        t = float(self.root.get_time())
+        return {
+            "outcome": outcome,
+            "success": outcome == "criterion_met" and not self.dry_run,
+            "judged_by": "controller (no ground truth on this side)",
+            "stop_reason": reason,
+            "state": STATES[int(status[0])],
+            "progress_at_stop": float(status[2]),
+            "drilling_time_s": float(status[3]) if np.isfinite(status[3]) else t,
+            "wall_time_s": wall,
+            "realtime_factor": t / wall if wall > 0 else float("inf"),
+            "simulated_time_s": t,
+            "specimen": self.scenario.specimen.kind,
+            "perception_mode": self.scenario.perception.mode,
+            "plane_fit": self.scenario.planner.plane_fit,
+            "dry_run": self.dry_run,
+            "circle_center_m": list(self.scenario.planner.center),
+            "skew_force_s_median": _nan_median(skews[:, 0]),
+            "skew_camera_s_median": _nan_median(skews[:, 1]),
+            "skew_force_s_max_abs": _nan_max_abs(skews[:, 0]),
+            "skew_camera_s_max_abs": _nan_max_abs(skews[:, 1]),
+        }
+
+
+def _nan_median(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.median(values)) if values.size else None
+
+
+def _nan_max_abs(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.max(np.abs(values))) if values.size else None
+
+
+def run_hardware(scenario: Scenario, lcm_url: str | None = None, dry_run: bool = False,
+                 out_dir: Path | None = None) -> dict:
+    """``craniodrill hardware``: the trial in real time with a live status line until the
+    supervisor is done (or ``simulation.max_time_s``, or Ctrl-C: a protective stop is
+    the lab's DRILL_STOP; Ctrl-C here stops commanding, and the arm driver holds)."""
+    lcm = DrakeLcm(lcm_url or scenario.lcm.url)
+    run = HardwareRun(scenario, lcm, dry_run=dry_run, out_dir=out_dir, realtime=True)
+    end = scenario.simulation.max_time_s
+    try:
+        with tqdm(total=end, unit="s", file=sys.stderr, disable=not scenario.simulation.progress,
+                  bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}{postfix}]") as bar:
+            while run.root.get_time() < end - 1e-9 and not run.finished:
+                run.step_to(min(end, run.root.get_time() + 0.5))
+                status, skew = run.status(), run.skews[-1]
+                bar.set_postfix_str(
+                    f"{STATES[int(status[0])]} {REASONS[int(status[1])]}  "
+                    f"c>=stop {status[2]:.0%}  skew force {skew[0] * 1e3:+.0f} ms "
+                    f"camera {skew[1] * 1e3:+.0f} ms", refresh=False)
+                bar.update(run.root.get_time() - bar.n)
+    except KeyboardInterrupt:
+        print("craniodrill hardware: interrupted; the last command stands (the driver "
+              "holds it)", file=sys.stderr)
+    finally:
+        run.close()
+    summary = run.summary()
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

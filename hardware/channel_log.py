@@ -1,0 +1,98 @@
+"""The hardware run's log of every LCM channel, written as messages arrive.
+
+On a UDP multicast URL (the lab, or the emulator in another process) the log is
+``lcm-logger``'s, the lcm package's own logger: every channel, flushed every 100 ms, so a
+crash keeps what happened (``lcm_all.lcm``). CAMERA frames are the bulk (30 JPEGs a
+second): with ``log_camera_every`` > 1 lcm-logger leaves CAMERA out and one frame in that
+many goes to ``camera.lcm`` from this process instead.
+
+In-process (``memq://``: tests, the emulator in the same process) no other process can
+listen, so this process writes ``lcm_all.lcm`` itself, one subscription per channel of the
+lab's diagram. pydrake keeps one message per subscription between two handles, so there
+a burst of one channel can thin out; lcm-logger has no such limit.
+"""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pydrake.lcm import DrakeLcmInterface
+
+from craniodrill.hardware.lcm_log import LcmLogWriter
+
+ALL_CHANNELS_LOG = "lcm_all.lcm"
+CAMERA_LOG = "camera.lcm"
+
+
+def lcm_logger_executable() -> str | None:
+    """``lcm-logger`` next to this Python (the venv's) or on PATH."""
+    beside = Path(sys.executable).with_name("lcm-logger")
+    return str(beside) if beside.is_file() else shutil.which("lcm-logger")
+
+
+class ChannelLog:
+    def __init__(self, lcm: DrakeLcmInterface, out_dir: Path, channels: tuple[str, ...],
+                 camera_channel: str, camera_every: int):
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.path = out_dir / ALL_CHANNELS_LOG
+        self.camera_path: Path | None = None
+        self._logger: subprocess.Popen | None = None
+        self._writers: list[LcmLogWriter] = []
+        camera_every = max(1, int(camera_every))
+        url = lcm.get_lcm_url()
+        executable = lcm_logger_executable()
+        if url.startswith("udpm://") and executable is not None:
+            # LCM anchors the pattern; the look-ahead leaves out exactly the camera channel.
+            pattern = ".*" if camera_every == 1 else f"(?!{camera_channel}$).*"
+            self._logger = subprocess.Popen(
+                [executable, "--quiet", "--force", "--flush-interval=100",
+                 f"--lcm-url={url}", f"--channel={pattern}", str(self.path)],
+                stdin=subprocess.DEVNULL,
+            )
+            if camera_every > 1:
+                self.camera_path = out_dir / CAMERA_LOG
+                self._subscribe(lcm, (camera_channel,), camera_channel, camera_every,
+                                LcmLogWriter(self.camera_path))
+        else:
+            self._subscribe(lcm, channels, camera_channel, camera_every,
+                            LcmLogWriter(self.path))
+
+    def _subscribe(self, lcm, channels, camera_channel, camera_every, writer) -> None:
+        self._writers.append(writer)
+        camera_frames = [0]
+
+        def recorder(channel: str):
+            def record(data: bytes) -> None:
+                if writer.closed:
+                    return
+                if channel == camera_channel:
+                    camera_frames[0] += 1
+                    if (camera_frames[0] - 1) % camera_every:
+                        return
+                writer.write(int(time.time() * 1e6), channel, data)
+
+            return record
+
+        for channel in channels:
+            lcm.Subscribe(channel, recorder(channel))
+
+    def flush(self) -> None:
+        for writer in self._writers:
+            writer.flush()
+
+    def close(self) -> None:
+        for writer in self._writers:
+            writer.close()
+        if self._logger is not None and self._logger.poll() is None:
+            time.sleep(0.2)  # let lcm-logger take the last messages
+            self._logger.send_signal(signal.SIGINT)
+            try:
+                self._logger.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._logger.kill()
