@@ -39,6 +39,7 @@ from craniodrill.diagrams.scenario import Scenario, ScenarioError
 from craniodrill.diagrams.trial import TrialDiagram
 from craniodrill.diagrams.workcell import NUM_ARM_JOINTS, make_arm_plant, tip_pose
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, ChannelLog
+from craniodrill.hardware.command_stream import CommandStreamer
 from craniodrill.hardware.drill_status import (
     DRILL_STATUS_CHANNEL,
     DRILL_STOP_CHANNEL,
@@ -53,6 +54,7 @@ from craniodrill.hardware.station import (
     FORCE_SENSOR_CHANNEL,
     make_hardware_station,
 )
+from craniodrill.hardware.timing import TimingProbe, loop_timing
 from craniodrill.systems.supervisor import DONE, REASONS
 
 __all__ = ["ALL_CHANNELS_LOG", "HardwareError", "HardwareRun", "run_hardware"]
@@ -119,25 +121,33 @@ def start_from_measured_pose(
     return dc.replace(scenario, planner=planner), start
 
 
+def check_hardware_scenario(scenario: Scenario) -> None:
+    """What the lab cannot run, as a one-line ``ScenarioError``."""
+    if scenario.perception.mode == "oracle":
+        raise ScenarioError(
+            "perception.mode: oracle reads the specimen's ground truth, which the lab does "
+            "not have; use image or image_force"
+        )
+
+
 @dc.dataclass
 class HardwareTrial:
     trial: TrialDiagram
     scenario: Scenario
     stop_listener: DrillStopListener
     log: ChannelLog | None
+    timing: TimingProbe
 
 
 def build_hardware_trial(
     scenario: Scenario, lcm: DrakeLcmInterface, q_measured: np.ndarray,
     dry_run: bool = False, out_dir: Path | None = None, capture=None,
+    streamer: CommandStreamer | None = None,
 ) -> HardwareTrial:
     """The hardware diagram: station on ``lcm`` + the controller started from
-    ``q_measured`` + DRILL_STATUS / DRILL_STOP (+ the all-channel log in ``out_dir``)."""
-    if scenario.perception.mode == "oracle":
-        raise ScenarioError(
-            "perception.mode: oracle reads the specimen's ground truth, which the lab does "
-            "not have; use image or image_force"
-        )
+    ``q_measured`` + DRILL_STATUS / DRILL_STOP (+ the all-channel log in ``out_dir``).
+    ``streamer``: see ``make_hardware_station``."""
+    check_hardware_scenario(scenario)
     scenario, start = start_from_measured_pose(scenario, q_measured)
     # Freshness of the lab's inputs is judged from their timestamps by the station's
     # input monitor; a resting arm's encoders may read the same value for seconds.
@@ -146,7 +156,8 @@ def build_hardware_trial(
     suffix = scenario.lcm.channel_suffix
     builder = DiagramBuilder()
     station = builder.AddSystem(make_hardware_station(
-        scenario, lcm, q_initial=start.q, dry_run=dry_run, capture=capture))
+        scenario, lcm, q_initial=start.q, dry_run=dry_run, capture=capture,
+        streamer=streamer))
     stop = builder.AddNamedSystem("drill_stop", DrillStopListener(lcm, DRILL_STOP_CHANNEL + suffix))
     sources = {
         name: station.GetOutputPort(name)
@@ -167,6 +178,13 @@ def build_hardware_trial(
                                 publish_period=1.0 / scenario.hardware.status_rate_hz),
     )
     builder.Connect(sender.get_output_port(0), publisher.get_input_port())
+    image = controller["image_completion"]
+    probe = builder.AddNamedSystem("timing_probe", TimingProbe(
+        len(start.q), 1.0 / scenario.hardware.command_rate_hz,
+        lambda: len(getattr(image, "update_seconds", ())),
+        command_times=streamer.publish_times if streamer is not None else None))
+    builder.Connect(station.GetOutputPort("camera.frame_time"), probe.GetInputPort("frame_time"))
+    builder.Connect(controller["ik"].GetOutputPort("q_cmd"), probe.GetInputPort("q_cmd_ik"))
     log = None
     if out_dir is not None:
         log = ChannelLog(lcm, out_dir, tuple(name + suffix for name in LOGGED_CHANNELS),
@@ -174,7 +192,7 @@ def build_hardware_trial(
     diagram = builder.Build()
     diagram.set_name("craniodrill_hardware")
     return HardwareTrial(TrialDiagram(diagram, station, controller, None, start), scenario,
-                         stop, log)
+                         stop, log, probe)
 
 
 class HardwareRun:
@@ -184,13 +202,19 @@ class HardwareRun:
     def __init__(self, scenario: Scenario, lcm: DrakeLcmInterface, dry_run: bool = False,
                  out_dir: Path | None = None, realtime: bool = False,
                  pump: Callable[[], None] | None = None, capture=None):
+        check_hardware_scenario(scenario)  # before waiting on the lab
         suffix = scenario.lcm.channel_suffix
         first = wait_for_arm_status(lcm, ARM_STATUS_CHANNEL + suffix,
                                     scenario.hardware.startup_timeout_s, pump)
         self.q_start = np.array(first.joint_position_measured)
         self.dry_run = dry_run
+        # In real time on a network URL the commands stream from their own thread.
+        self.streamer = None
+        if realtime and lcm.get_lcm_url().startswith("udpm://"):
+            self.streamer = CommandStreamer(lcm.get_lcm_url(), ARM_COMMAND_CHANNEL + suffix,
+                                            scenario.hardware.command_rate_hz, self.q_start)
         self.hardware = build_hardware_trial(scenario, lcm, self.q_start, dry_run, out_dir,
-                                             capture)
+                                             capture, self.streamer)
         self.scenario = self.hardware.scenario
         diagram = self.hardware.trial.diagram
         self.simulator = Simulator(diagram)
@@ -204,6 +228,8 @@ class HardwareRun:
         self.skews: list[np.ndarray] = []
         self._started = time.perf_counter()
         self.simulator.Initialize()
+        if self.streamer is not None:
+            self.streamer.start()
 
     def status(self) -> np.ndarray:
         return self._status_port.Eval(self._supervisor.GetMyContextFromRoot(self.root))
@@ -223,6 +249,8 @@ class HardwareRun:
         return int(self.status()[0]) == DONE
 
     def close(self) -> None:
+        if self.streamer is not None:
+            self.streamer.stop()
         if self.hardware.log is not None:
             self.hardware.log.close()
 
@@ -254,6 +282,10 @@ class HardwareRun:
             "skew_camera_s_median": _nan_median(skews[:, 1]),
             "skew_force_s_max_abs": _nan_max_abs(skews[:, 0]),
             "skew_camera_s_max_abs": _nan_max_abs(skews[:, 1]),
+            **loop_timing(self.hardware.timing),
+            "command_stream": "process" if self.streamer is not None else "diagram",
+            "command_stream_realtime_priority": (
+                self.streamer.realtime_priority if self.streamer is not None else None),
         }
 
 
@@ -280,6 +312,8 @@ def run_hardware(scenario: Scenario, lcm_url: str | None = None, dry_run: bool =
                   bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}{postfix}]") as bar:
             while run.root.get_time() < end - 1e-9 and not run.finished:
                 run.step_to(min(end, run.root.get_time() + 0.5))
+                if run.finished:  # two more DRILL_STATUS periods, so everyone sees "done"
+                    run.step_to(run.root.get_time() + 2.0 / scenario.hardware.status_rate_hz)
                 status, skew = run.status(), run.skews[-1]
                 bar.set_postfix_str(
                     f"{STATES[int(status[0])]} {REASONS[int(status[1])]}  "

@@ -25,13 +25,15 @@ ones; the ``input_monitor`` latches any fault for the supervisor.
     - arm.position_sent
     - force_sensor.force
     - camera.rgb_image
+    - camera.frame_time
     - station.fault
     - station.skew
     - camera.tool_pose
     - force_sensor.tool_pose
     - station.alignment_gap
 
-``arm.position_sent``: what the command gate let out (8). ``station.fault``: the input
+``arm.position_sent``: what the command gate let out (8). ``camera.frame_time``: the
+latest frame's own timestamp (1, s). ``station.fault``: the input
 monitor's latched fault (1, reason index, 0 = none); ``station.skew``: force − arm and
 frame − arm timestamps (2, s). ``camera.tool_pose`` / ``force_sensor.tool_pose``: the tip
 pose at the latest frame's / force sample's own timestamp (``time_alignment``);
@@ -192,12 +194,16 @@ def make_hardware_station(
     q_initial: np.ndarray | None = None,
     dry_run: bool = False,
     capture=None,
+    streamer=None,
 ) -> Diagram:
     """The hardware station Diagram (named ``station``) on ``lcm`` (default: a DrakeLcm on
     ``scenario.lcm.url``). ``q_initial``: the posture measured at start-up (the command
     gate starts there; default: the home posture). ``dry_run``: the gate holds
     ``q_initial``. ``capture``: an opened ``cv2.VideoCapture`` for
-    ``hardware.camera_source: capture`` (default: opens ``hardware.capture_device``)."""
+    ``hardware.camera_source: capture`` (default: opens ``hardware.capture_device``).
+    ``streamer``: a ``CommandStreamer`` that publishes the commands on its own thread (the
+    real-time run); without one, Drake's ``IiwaCommandSender`` and an
+    ``LcmPublisherSystem`` publish them from the diagram (stepped runs)."""
     from craniodrill.diagrams.station import ToolPose, home_posture
 
     config = scenario.hardware
@@ -230,18 +236,26 @@ def make_hardware_station(
     )
     builder.ExportInput(gate.get_input_port(0), "arm.position_commanded")
     builder.ExportOutput(gate.get_output_port(0), "arm.position_sent")
-    sender = builder.AddNamedSystem(
-        "arm.command_sender", IiwaCommandSender(NUM_ARM_JOINTS, IiwaControlMode.kPositionOnly)
-    )
-    builder.Connect(gate.get_output_port(0), sender.get_position_input_port())
-    command_publisher = builder.AddNamedSystem(
-        "arm.command_publisher",
-        LcmPublisherSystem.Make(
-            ARM_COMMAND_CHANNEL + suffix, lcmt_iiwa_command, lcm,
-            publish_period=1.0 / config.command_rate_hz, use_cpp_serializer=True,
-        ),
-    )
-    builder.Connect(sender.get_output_port(), command_publisher.get_input_port())
+    if streamer is not None:
+        from craniodrill.hardware.command_stream import CommandHandoff
+
+        handoff = builder.AddNamedSystem("arm.command_handoff",
+                                         CommandHandoff(streamer, NUM_ARM_JOINTS))
+        builder.Connect(gate.get_output_port(0), handoff.get_input_port(0))
+    else:
+        sender = builder.AddNamedSystem(
+            "arm.command_sender",
+            IiwaCommandSender(NUM_ARM_JOINTS, IiwaControlMode.kPositionOnly),
+        )
+        builder.Connect(gate.get_output_port(0), sender.get_position_input_port())
+        command_publisher = builder.AddNamedSystem(
+            "arm.command_publisher",
+            LcmPublisherSystem.Make(
+                ARM_COMMAND_CHANNEL + suffix, lcmt_iiwa_command, lcm,
+                publish_period=1.0 / config.command_rate_hz, use_cpp_serializer=True,
+            ),
+        )
+        builder.Connect(sender.get_output_port(), command_publisher.get_input_port())
 
     force_subscriber = builder.AddNamedSystem(
         "force_sensor.subscriber",
@@ -270,6 +284,7 @@ def make_hardware_station(
         )
         builder.Connect(camera_subscriber.get_output_port(), camera.get_input_port(0))
     builder.ExportOutput(camera.GetOutputPort("rgb_image"), "camera.rgb_image")
+    builder.ExportOutput(camera.GetOutputPort("frame_time"), "camera.frame_time")
 
     monitor = builder.AddNamedSystem(
         "input_monitor",
