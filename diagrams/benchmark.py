@@ -24,6 +24,12 @@ Figures (keys of ``benchmark.json``):
   network's call per 20 Hz tick in that trial; ``full_trial_*`` its outcome. Skipped,
   with the reason under ``full_trial_skipped``, without both checkpoints in ``models/``.
 - ``ik_*`` / ``drake_diffik_*``: see ``craniodrill.diagrams.ik_benchmark``.
+- ``hw_*``: the hardware diagram against the LCM emulator, as two processes for
+  ``HARDWARE_BENCH_S`` over UDP multicast in a network namespace
+  (``craniodrill.hardware.loopback``): ``hw_command_period_jitter_ms_p99`` (|interval -
+  5 ms| of the ARM8_COMMAND stream), ``hw_camera_to_command_latency_ms_p95`` (a frame's
+  arrival to the first command after the IK solve that follows its image update; see
+  ``craniodrill.hardware.timing``). Both processes share this machine's cores.
 - ``machine``: what it ran on.
 """
 
@@ -176,6 +182,40 @@ def benchmark_full_trial(scenario: Scenario) -> dict:
     }
 
 
+HARDWARE_BENCH_S = 20.0  # controller run time of the hardware benchmark, s
+
+
+def benchmark_hardware(scenario: Scenario) -> dict:
+    """The hardware loop between two processes: ``craniodrill sim-driver`` and
+    ``craniodrill hardware`` (full system) over UDP multicast in a network namespace."""
+    import tempfile
+
+    from craniodrill.hardware.loopback import namespace_available, run_controller_and_emulator
+
+    if not namespace_available():
+        return {"hw_skipped": "cannot make a network namespace here (`unshare -rn` failed)"}
+    with tempfile.TemporaryDirectory() as folder:
+        run = run_controller_and_emulator(
+            Path(folder), HARDWARE_BENCH_S,
+            [f"specimen.kind={scenario.specimen.kind}", "perception.mode=image_force"])
+        if run.controller is None:
+            return {"hw_skipped": "the hardware run wrote no summary: " + run.logs()[-300:]}
+    summary = run.controller
+    return {
+        "hw_command_period_jitter_ms_p99": summary.get("command_period_jitter_ms_p99"),
+        "hw_command_period_jitter_ms_max": summary.get("command_period_jitter_ms_max"),
+        "hw_camera_to_command_latency_ms_p50": summary.get("camera_to_command_latency_ms_p50"),
+        "hw_camera_to_command_latency_ms_p95": summary.get("camera_to_command_latency_ms_p95"),
+        "hw_camera_to_command_samples": summary.get("camera_to_command_samples"),
+        "hw_skew_force_s_median": summary.get("skew_force_s_median"),
+        "hw_realtime_factor": summary.get("realtime_factor"),
+        "hw_command_stream": summary.get("command_stream"),
+        "hw_command_stream_realtime_priority": summary.get("command_stream_realtime_priority"),
+        "hw_setup": f"controller and emulator processes on this machine, {HARDWARE_BENCH_S:.0f} "
+                    "s, UDP multicast in a network namespace",
+    }
+
+
 def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) -> dict:
     from craniodrill.diagrams.ik_benchmark import benchmark_ik
 
@@ -188,6 +228,8 @@ def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) ->
         results.update(benchmark_full_trial(scenario))
     if only in (None, "ik"):
         results.update(benchmark_ik())
+    if only in (None, "hardware"):
+        results.update(benchmark_hardware(scenario))
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "benchmark.json").write_text(json.dumps(results, indent=2) + "\n")
     return results

@@ -16,8 +16,26 @@ def _run(*args, check=True):
 def test_help_lists_the_commands():
     out = _run("--help").stdout
     for command in ("simulate", "inspect", "scenario", "sweep", "benchmark", "dataset", "train",
-                    "evaluate"):
+                    "evaluate", "hardware", "sim-driver", "jog", "force-publisher"):
         assert command in out
+
+
+def test_hardware_without_a_robot_driver_says_which_channel(tmp_path):
+    result = _run("hardware", "--lcm-url", "memq://", "--set", "perception.mode=image",
+                  "--set", "hardware.startup_timeout_s=0.3", "--out", str(tmp_path), check=False)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1] == (
+        "craniodrill: ARM8_STATUS: no arm status within 0.3 s on memq:// (is the robot driver "
+        "or `craniodrill sim-driver` running, with the same URL?)")
+
+
+def test_hardware_rejects_oracle_perception_in_one_line(tmp_path):
+    result = _run("hardware", "--lcm-url", "memq://", "--set", "perception.mode=oracle",
+                  "--out", str(tmp_path), check=False)
+    assert result.returncode == 2
+    assert result.stderr.strip() == (
+        "craniodrill: perception.mode: oracle reads the specimen's ground truth, which the lab "
+        "does not have; use image or image_force")
 
 
 @pytest.mark.parametrize("hardware", [False, True], ids=["sim", "hardware"])

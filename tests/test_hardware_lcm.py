@@ -274,8 +274,7 @@ def test_a_full_trial_over_lcm_succeeds_by_the_emulators_ground_truth():
     while not emulator.finished and k * STEP < scenario.simulation.max_time_s:
         k += 1
         emulator.step_to(offset + k * STEP)
-        if not run.finished:
-            run.step_to(k * STEP)
+        run.step_to(k * STEP)  # done, it holds; the emulator ends on DRILL_STATUS "done"
     controller, truth = run.summary(), emulator.summary()
     assert controller["outcome"] == "criterion_met", controller
     assert truth["stop_reason"] == "completed" and truth["outcome"] == "success", truth
@@ -340,3 +339,22 @@ def test_a_capture_device_that_cannot_be_opened_is_named(tmp_path):
 
     with pytest.raises(CaptureError, match="hardware.capture_device: cannot open '.*nothing"):
         open_capture(str(tmp_path / "nothing.avi"))
+
+
+def test_channel_suffix_applies_to_every_channel():
+    """lcm.channel_suffix: two rigs on one network keep apart; the controller listens and
+    talks on the suffixed channels only."""
+    scenario = _scenario("lcm.channel_suffix=_RIG2")
+    lcm = DrakeLcm("memq://")
+    with pytest.raises(HardwareError, match="ARM8_STATUS_RIG2: no arm status"):
+        wait_for_arm_status(lcm, "ARM8_STATUS" + scenario.lcm.channel_suffix, 0.1)
+    emulator = EmulatorRun(scenario, lcm)
+    commands, plain = _subscribe(lcm, "ARM8_COMMAND_RIG2"), _subscribe(lcm, "ARM8_COMMAND")
+    statuses = _subscribe(lcm, "DRILL_STATUS_RIG2")
+    run = HardwareRun(scenario, lcm,
+                      pump=lambda: emulator.step_to(emulator.root.get_time() + STEP))
+    offset = emulator.root.get_time()
+    for k in range(1, 101):
+        emulator.step_to(offset + k * STEP)
+        run.step_to(k * STEP)
+    assert len(commands) >= 90 and not plain and statuses

@@ -1,0 +1,74 @@
+"""Controller and emulator as two processes over UDP multicast LCM on one machine: the
+way the lab's diagram is exercised without the lab (tests, ``craniodrill benchmark``).
+
+Inside a network namespace (``unshare -rn``: a private loopback with a multicast route,
+gone when the processes end) wherever one can be made; the machine's real interfaces are
+never used. ``namespace_available()`` says whether it can.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import json
+import shlex
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+LOOPBACK_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
+
+
+def namespace_available() -> bool:
+    try:
+        return subprocess.run(["unshare", "-rn", "true"], capture_output=True,
+                              timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@dc.dataclass
+class LoopbackRun:
+    returncode: int
+    controller: dict | None
+    emulator: dict | None
+    out_dir: Path
+
+    def logs(self) -> str:
+        """The two processes' output tails (for a failure message)."""
+        return "".join(
+            f"--- {name}\n" + (self.out_dir / name).read_text()[-2000:]
+            for name in ("controller.log", "emulator.log") if (self.out_dir / name).exists()
+        )
+
+
+def run_controller_and_emulator(out_dir: Path, controller_seconds: float,
+                                overrides: Sequence[str] = (),
+                                timeout_s: float = 600.0) -> LoopbackRun:
+    """Starts ``craniodrill sim-driver`` (for ``controller_seconds`` + 8 s at most) and
+    ``craniodrill hardware`` (for ``controller_seconds``) in a new network namespace;
+    returns both summaries (None where one was not written)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cli = f"{shlex.quote(sys.executable)} -m craniodrill.diagrams.cli"
+    common = " ".join(f"--set {shlex.quote(item)}" for item in
+                      ("simulation.progress=false", *overrides))
+    common += f" --lcm-url {shlex.quote(LOOPBACK_LCM_URL)}"
+    out = shlex.quote(str(out_dir))
+    script = f"""
+        ip link set lo up && ip route add 224.0.0.0/4 dev lo || exit 97
+        {cli} sim-driver {common} --set simulation.max_time_s={controller_seconds + 8} \
+            --out {out}/emulator > {out}/emulator.log 2>&1 &
+        {cli} hardware {common} --set simulation.max_time_s={controller_seconds} \
+            --out {out}/controller > {out}/controller.log 2>&1
+        rc=$?
+        wait
+        exit $rc
+    """
+    result = subprocess.run(["unshare", "-rn", "bash", "-c", script], timeout=timeout_s)
+
+    def summary(name: str) -> dict | None:
+        path = out_dir / name / "summary.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    return LoopbackRun(result.returncode, summary("controller"), summary("emulator"), out_dir)
