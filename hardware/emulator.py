@@ -46,12 +46,17 @@ from craniodrill.hardware.drill_status import (
     read_status,
 )
 from craniodrill.hardware.lcm_camera import CAMERA_CHANNEL, ImageArraySender
+from craniodrill.hardware.lcm_log import LcmLogWriter
 from craniodrill.hardware.station import (
     ARM_COMMAND_CHANNEL,
     ARM_STATUS_CHANNEL,
     FORCE_SENSOR_CHANNEL,
 )
+from craniodrill.systems.signal_logger import PoseToVector, SignalLogger
 from craniodrill.systems.supervisor import DONE
+
+TRUTH_LOG = "truth.lcm"  # the emulator's ground-truth signals (read_signal_log reads it)
+CONTROLLER_LOST_AFTER_S = 5.0  # no ARM8_COMMAND this long after the last: the run ends
 
 
 class ForceTorqueSender(LeafSystem):
@@ -113,6 +118,8 @@ class Emulator:
     trial: object  # the simulation's TrialDiagram parts: station, world, start
     status_subscriber: LcmSubscriberSystem
     observer_stop: ObserverStop
+    command_receiver: IiwaCommandReceiver
+    truth_log: LcmLogWriter | None = None
 
 
 def emulator_scenario(scenario: Scenario) -> Scenario:
@@ -122,8 +129,11 @@ def emulator_scenario(scenario: Scenario) -> Scenario:
     return dc.replace(scenario, perception=perception)
 
 
-def build_emulator(scenario: Scenario, lcm: DrakeLcmInterface) -> Emulator:
-    """The emulator diagram on ``lcm`` (see the module docstring)."""
+def build_emulator(scenario: Scenario, lcm: DrakeLcmInterface,
+                   truth_log: Path | None = None) -> Emulator:
+    """The emulator diagram on ``lcm`` (see the module docstring). ``truth_log``: where to
+    write the ground truth as a signal log (``TRUTH_LOG`` in ``sim-driver``'s ``--out``):
+    what no controller sees, for comparing a run's estimates afterwards."""
     from craniodrill.diagrams.station import make_station
     from craniodrill.diagrams.trial import TrialDiagram, trial_start
     from craniodrill.diagrams.world import add_world, make_specimen_model
@@ -199,19 +209,40 @@ def build_emulator(scenario: Scenario, lcm: DrakeLcmInterface) -> Emulator:
         "drill_status.subscriber",
         LcmSubscriberSystem.Make(DRILL_STATUS_CHANNEL + suffix, lcmt_drake_signal, lcm),
     )
+    writer = None
+    if truth_log is not None:
+        writer = LcmLogWriter(truth_log)
+        tip = builder.AddNamedSystem("tip_vector", PoseToVector())
+        builder.Connect(station.GetOutputPort("arm.tool_pose"), tip.get_input_port())
+        for name, signals, rate in (
+            ("truth_logger", {
+                "q": station.GetOutputPort("arm.position_measured"),
+                "q_cmd": command.GetOutputPort("position"),
+                "tip": tip.get_output_port(),
+                "force": world.force_sensor.GetOutputPort("force"),
+                "membrane_depth": world.specimen.GetOutputPort("membrane_depth"),
+            }, 30.0),
+            ("truth_profile_logger",
+             {"c_true": world.specimen.GetOutputPort("completion_true")}, 2.0),
+        ):
+            logger = builder.AddNamedSystem(
+                name, SignalLogger(writer, {k: p.size() for k, p in signals.items()}, rate))
+            for key, port in signals.items():
+                builder.Connect(port, logger.GetInputPort(key))
     diagram = builder.Build()
     diagram.set_name("sim_driver")
     trial = TrialDiagram(diagram, station, None, world, start)
-    return Emulator(diagram, trial, status_subscriber, observer_stop)
+    return Emulator(diagram, trial, status_subscriber, observer_stop, command, writer)
 
 
 class EmulatorRun:
     """Steps an emulator; ``step_to(t)`` advances it, ``finished`` says when the
     controller reported ``done`` (or the observer stopped it), ``summary()`` judges."""
 
-    def __init__(self, scenario: Scenario, lcm: DrakeLcmInterface, realtime: bool = False):
+    def __init__(self, scenario: Scenario, lcm: DrakeLcmInterface, realtime: bool = False,
+                 truth_log: Path | None = None):
         self.scenario = scenario
-        self.emulator = build_emulator(scenario, lcm)
+        self.emulator = build_emulator(scenario, lcm, truth_log)
         self.simulator = Simulator(self.emulator.diagram)
         if realtime:
             self.simulator.set_target_realtime_rate(1.0)
@@ -219,9 +250,15 @@ class EmulatorRun:
         self.simulator.Initialize()
         self._started = time.perf_counter()
         self.last_status: dict | None = None
+        self.last_command_at: float | None = None  # emulator time of the newest command
+        self._last_command_utime = 0.0
 
     def step_to(self, t: float) -> None:
         self.simulator.AdvanceTo(t)
+        receiver = self.emulator.command_receiver
+        utime = receiver.GetOutputPort("time").Eval(receiver.GetMyContextFromRoot(self.root))[0]
+        if utime != self._last_command_utime:
+            self._last_command_utime, self.last_command_at = utime, self.root.get_time()
         subscriber = self.emulator.status_subscriber
         message = subscriber.get_output_port().Eval(subscriber.GetMyContextFromRoot(self.root))
         if message.dim:
@@ -230,6 +267,11 @@ class EmulatorRun:
     @property
     def finished(self) -> bool:
         return self.last_status is not None and int(self.last_status["state"]) == DONE
+
+    def controller_lost(self, after_s: float = CONTROLLER_LOST_AFTER_S) -> bool:
+        """Commands came and then stopped for ``after_s`` (the controller went away)."""
+        return (self.last_command_at is not None
+                and self.root.get_time() - self.last_command_at > after_s)
 
     def summary(self) -> dict:
         """Ground truth at this moment, judged as the controller stopped (or ``timeout``)."""
@@ -255,16 +297,19 @@ class EmulatorRun:
             "stop_reason": reason,
             "progress_at_stop": float(status.get("progress", np.nan)),
             "role": "sim-driver (ground truth)",
+            "controller_lost": self.controller_lost(),
         }
 
 
 def run_emulator(scenario: Scenario, lcm_url: str | None = None, out_dir: Path | None = None,
                  realtime: bool = True, on_status=None) -> dict:
     """``craniodrill sim-driver``: runs the emulator in real time until the controller
-    reports done (plus a second for its last command) or ``simulation.max_time_s``;
-    writes ``out_dir/summary.json``."""
+    reports done (plus a second for its last command), its commands stop for
+    ``CONTROLLER_LOST_AFTER_S``, or ``simulation.max_time_s``; writes
+    ``out_dir/summary.json``."""
     lcm = DrakeLcm(lcm_url or scenario.lcm.url)
-    run = EmulatorRun(scenario, lcm, realtime=realtime)
+    run = EmulatorRun(scenario, lcm, realtime=realtime,
+                      truth_log=out_dir / TRUTH_LOG if out_dir is not None else None)
     end = scenario.simulation.max_time_s
     done_at = None
     while run.root.get_time() < end:
@@ -275,7 +320,11 @@ def run_emulator(scenario: Scenario, lcm_url: str | None = None, out_dir: Path |
             done_at = run.root.get_time()
         if done_at is not None and run.root.get_time() >= done_at + 1.0:
             break
+        if done_at is None and run.controller_lost():
+            break  # judged as a timeout, with controller_lost in the summary
     summary = run.summary()
+    if run.emulator.truth_log is not None:
+        run.emulator.truth_log.close()
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

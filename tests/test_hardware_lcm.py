@@ -358,3 +358,15 @@ def test_channel_suffix_applies_to_every_channel():
         emulator.step_to(offset + k * STEP)
         run.step_to(k * STEP)
     assert len(commands) >= 90 and not plain and statuses
+
+
+def test_the_emulator_notices_when_the_controller_goes_away():
+    scenario = _scenario()
+    emulator, run, _ = _emulated(scenario, 1.0)
+    assert emulator.last_command_at is not None and not emulator.controller_lost()
+    t = emulator.root.get_time()
+    for k in range(1, 56):  # as sim-driver steps: 0.1 s at a time
+        emulator.step_to(t + 0.1 * k)
+        assert emulator.controller_lost() == (k > 51), k  # no command for more than 5 s
+    assert emulator.controller_lost() and emulator.summary()["outcome"] == "timeout"
+    assert emulator.summary()["controller_lost"]

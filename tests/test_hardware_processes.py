@@ -10,6 +10,8 @@ import pytest
 from drake import lcmt_iiwa_command
 
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, CAMERA_LOG
+from craniodrill.hardware.emulator import TRUTH_LOG
+from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.hardware.loopback import namespace_available, run_controller_and_emulator
 
 
@@ -26,6 +28,8 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     assert abs(controller["skew_force_s_median"]) < 0.02, controller
     assert controller["camera_to_command_samples"] > 10, controller
     assert emulator["role"].startswith("sim-driver") and emulator["outcome"] == "timeout"
+    truth = read_signal_log(tmp_path / "emulator" / TRUTH_LOG)  # what the controller never saw
+    assert truth["c_true"][1].shape[1] == 320 and len(truth["tip"][0]) > 100
 
     times: dict[str, list[int]] = {}
     command_stamps = []
