@@ -29,7 +29,9 @@ Figures (keys of ``benchmark.json``):
   (``craniodrill.hardware.loopback``): ``hw_command_period_jitter_ms_p99`` (|interval -
   5 ms| of the ARM8_COMMAND stream), ``hw_camera_to_command_latency_ms_p95`` (a frame's
   arrival to the first command after the IK solve that follows its image update; see
-  ``craniodrill.hardware.timing``). Both processes share this machine's cores.
+  ``craniodrill.hardware.timing``). Both processes share this machine's cores. Measured
+  with the default ``hardware.command_stream: process`` and again
+  (``hw_diagram_stream_*``) with ``diagram``.
 - ``machine``: what it ran on.
 """
 
@@ -194,26 +196,34 @@ def benchmark_hardware(scenario: Scenario) -> dict:
 
     if not namespace_available():
         return {"hw_skipped": "cannot make a network namespace here (`unshare -rn` failed)"}
-    with tempfile.TemporaryDirectory() as folder:
-        run = run_controller_and_emulator(
-            Path(folder), HARDWARE_BENCH_S,
-            [f"specimen.kind={scenario.specimen.kind}", "perception.mode=image_force"])
-        if run.controller is None:
-            return {"hw_skipped": "the hardware run wrote no summary: " + run.logs()[-300:]}
-    summary = run.controller
-    return {
-        "hw_command_period_jitter_ms_p99": summary.get("command_period_jitter_ms_p99"),
-        "hw_command_period_jitter_ms_max": summary.get("command_period_jitter_ms_max"),
-        "hw_camera_to_command_latency_ms_p50": summary.get("camera_to_command_latency_ms_p50"),
-        "hw_camera_to_command_latency_ms_p95": summary.get("camera_to_command_latency_ms_p95"),
-        "hw_camera_to_command_samples": summary.get("camera_to_command_samples"),
-        "hw_skew_force_s_median": summary.get("skew_force_s_median"),
-        "hw_realtime_factor": summary.get("realtime_factor"),
-        "hw_command_stream": summary.get("command_stream"),
-        "hw_command_stream_realtime_priority": summary.get("command_stream_realtime_priority"),
-        "hw_setup": f"controller and emulator processes on this machine, {HARDWARE_BENCH_S:.0f} "
-                    "s, UDP multicast in a network namespace",
-    }
+    results = {}
+    for stream, prefix in (("process", "hw_"), ("diagram", "hw_diagram_stream_")):
+        with tempfile.TemporaryDirectory() as folder:
+            run = run_controller_and_emulator(
+                Path(folder), HARDWARE_BENCH_S,
+                [f"specimen.kind={scenario.specimen.kind}", "perception.mode=image_force",
+                 f"hardware.command_stream={stream}"])
+            if run.controller is None:
+                results[f"{prefix}skipped"] = ("the hardware run wrote no summary: "
+                                               + run.logs()[-300:])
+                continue
+        summary = run.controller
+        results.update({
+            f"{prefix}command_period_jitter_ms_p99": summary.get("command_period_jitter_ms_p99"),
+            f"{prefix}command_period_jitter_ms_max": summary.get("command_period_jitter_ms_max"),
+            f"{prefix}camera_to_command_latency_ms_p50":
+                summary.get("camera_to_command_latency_ms_p50"),
+            f"{prefix}camera_to_command_latency_ms_p95":
+                summary.get("camera_to_command_latency_ms_p95"),
+            f"{prefix}camera_to_command_samples": summary.get("camera_to_command_samples"),
+            f"{prefix}skew_force_s_median": summary.get("skew_force_s_median"),
+            f"{prefix}realtime_factor": summary.get("realtime_factor"),
+        })
+    results["hw_setup"] = (f"controller and emulator processes on this machine, "
+                           f"{HARDWARE_BENCH_S:.0f} s each, UDP multicast in a network "
+                           "namespace; hw_*: the default command stream (process), "
+                           "hw_diagram_stream_*: hardware.command_stream=diagram")
+    return results
 
 
 def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) -> dict:

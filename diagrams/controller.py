@@ -14,6 +14,7 @@ is outside it — the simulated or the hardware station and, in simulation, the 
     fault                                                        (optional: hardware)
     camera.tool_pose, force_sensor.tool_pose    (optional: the tip pose at each sample's
                                                  own timestamp; default arm.tool_pose)
+    force_sensor.sample_time                    (optional: that force sample's stamp)
 
 Any block can be replaced without editing this builder: ``replace={"image_completion":
 MyEstimator(...)}`` uses your system instead, as long as it has the same port names.
@@ -282,6 +283,8 @@ def add_controller(
         connect(external("force_sensor.force"), force_completion, "force")
         connect(external("force_sensor.tool_pose" if "force_sensor.tool_pose" in sources
                          else "arm.tool_pose"), force_completion, "tip_pose")
+        if "force_sensor.sample_time" in sources:  # the pose above is at that stamp
+            connect(sources["force_sensor.sample_time"], force_completion, "sample_time")
         for port in ("c_force", "c_force_valid", "drill_index"):
             connect(force_completion.GetOutputPort(port), fusion, port)
     connect(fusion.GetOutputPort("c"), plane_fit, "c")

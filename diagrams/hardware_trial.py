@@ -162,8 +162,10 @@ def build_hardware_trial(
     sources = {
         name: station.GetOutputPort(name)
         for name in ("arm.position_measured", "arm.tool_pose", "force_sensor.force",
-                     "camera.rgb_image", "camera.tool_pose", "force_sensor.tool_pose")
+                     "camera.rgb_image", "camera.tool_pose")
     }
+    for name in ("force_sensor.tool_pose", "force_sensor.sample_time"):
+        sources[name] = station.GetOutputPort(name)
     sources["e_stop"] = stop.GetOutputPort("e_stop")
     sources["fault"] = station.GetOutputPort("station.fault")
     controller = add_controller(builder, scenario, sources, start)
@@ -210,7 +212,8 @@ class HardwareRun:
         self.dry_run = dry_run
         # In real time on a network URL the commands stream from their own thread.
         self.streamer = None
-        if realtime and lcm.get_lcm_url().startswith("udpm://"):
+        if (realtime and lcm.get_lcm_url().startswith("udpm://")
+                and scenario.hardware.command_stream == "process"):
             self.streamer = CommandStreamer(lcm.get_lcm_url(), ARM_COMMAND_CHANNEL + suffix,
                                             scenario.hardware.command_rate_hz, self.q_start)
         self.hardware = build_hardware_trial(scenario, lcm, self.q_start, dry_run, out_dir,

@@ -158,6 +158,9 @@ class HardwareConfig:
     # Velocity limit of the command gate, as a fraction of the model's joint limits: the
     # last check before ARM8_COMMAND (the IK plans within ik.velocity_scale of them).
     command_velocity_fraction: float = 0.8
+    # How ARM8_COMMAND leaves in real time: from a process of its own at a steady rate
+    # (process), or from the diagram's publish events (diagram; stepped runs always).
+    command_stream: str = "process"
     log_camera_every: int = 30  # the all-channel log keeps one CAMERA frame in this many
     jog_step_m: float = 0.0001  # `craniodrill jog`: one key press moves the tip this far, m
 
@@ -184,6 +187,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "planner.plane_fit_heights": ("current", "first_touch"),
     "hardware.camera_source": ("lcm", "capture"),
     "hardware.camera_compression": ("jpeg", "zlib", "none"),
+    "hardware.command_stream": ("process", "diagram"),
 }
 
 

@@ -24,6 +24,7 @@ ones; the ``input_monitor`` latches any fault for the supervisor.
     - arm.tool_pose
     - arm.position_sent
     - force_sensor.force
+    - force_sensor.sample_time
     - camera.rgb_image
     - camera.frame_time
     - station.fault
@@ -33,7 +34,8 @@ ones; the ``input_monitor`` latches any fault for the supervisor.
     - station.alignment_gap
 
 ``arm.position_sent``: what the command gate let out (8). ``camera.frame_time``: the
-latest frame's own timestamp (1, s). ``station.fault``: the input
+latest frame's own timestamp (1, s); ``force_sensor.sample_time``: the latest force
+sample's (1, s). ``station.fault``: the input
 monitor's latched fault (1, reason index, 0 = none); ``station.skew``: force − arm and
 frame − arm timestamps (2, s). ``camera.tool_pose`` / ``force_sensor.tool_pose``: the tip
 pose at the latest frame's / force sample's own timestamp (``time_alignment``);
@@ -264,6 +266,7 @@ def make_hardware_station(
     force = builder.AddNamedSystem("force_sensor", ForceTorqueReceiver())
     builder.Connect(force_subscriber.get_output_port(), force.get_input_port(0))
     builder.ExportOutput(force.GetOutputPort("force"), "force_sensor.force")
+    builder.ExportOutput(force.GetOutputPort("force_time"), "force_sensor.sample_time")
 
     camera_config = scenario.perception.camera
     if config.camera_source == "capture":

@@ -60,10 +60,21 @@ class ForceFeatureWindow:
         self._next = 0  # ring slot the next row goes to
         self.count = 0  # rows pushed so far
         self._previous_z: float | None = None
+        self._previous_time: float | None = None
 
-    def push(self, force: np.ndarray, tip_position: np.ndarray) -> np.ndarray:
-        """Adds one tick's row; returns it (7,)."""
+    def push(self, force: np.ndarray, tip_position: np.ndarray,
+             sample_time: float | None = None) -> np.ndarray:
+        """Adds one tick's row; returns it (7,). ``sample_time`` (s): the force sample's own
+        timestamp, where the tip position is the pose at that stamp (the hardware
+        station's alignment); v_z is then the height change over the stamps' interval
+        (the last v_z again when no new sample came), not over one tick."""
         row = feature_row(force, tip_position, self._previous_z, self.rate_hz, self.center)
+        if sample_time is not None and np.isfinite(sample_time):
+            if self._previous_time is not None and self.count:
+                interval = sample_time - self._previous_time
+                previous_v_z = self._rows[(self._next - 1) % self.window_size, 6]
+                row[6] = (row[5] - self._previous_z) / interval if interval > 0 else previous_v_z
+            self._previous_time = float(sample_time)
         self._previous_z = float(row[5])
         self._rows[self._next] = row
         self._next = (self._next + 1) % self.window_size
@@ -97,6 +108,7 @@ class ForceCompletion(LeafSystem):
         input_ports:
         - force
         - tip_pose
+        - sample_time
         output_ports:
         - c_force
         - c_force_valid
@@ -104,6 +116,9 @@ class ForceCompletion(LeafSystem):
 
     - ``force`` (3, N): the force sensor's latest sample (force on the specimen, F_R).
     - ``tip_pose`` (abstract ``RigidTransform`` X_R_tip): the drill tip in F_R.
+    - ``sample_time`` (1, s, optional): the force sample's own timestamp, where
+      ``tip_pose`` is the pose at that stamp (hardware); v_z then uses the stamps'
+      interval (``ForceFeatureWindow.push``).
     - ``c_force`` (K, 1): predicted completion in [0, 1]; element k is the completion at
       the drill at t + (k+1)/f, i.e. at the trajectory point k+1 ahead of the drill's
       (one point per tick: 320 points per 16 s turn at 20 Hz). Zeros until valid.
@@ -138,6 +153,7 @@ class ForceCompletion(LeafSystem):
         self._tip_pose = self.DeclareAbstractInputPort(
             "tip_pose", AbstractValue.Make(RigidTransform())
         )
+        self._sample_time = self.DeclareVectorInputPort("sample_time", 1)
         self._window = self.DeclareAbstractState(
             AbstractValue.Make(ForceFeatureWindow(window, rate_hz, center))
         )
@@ -166,7 +182,9 @@ class ForceCompletion(LeafSystem):
             state.get_mutable_abstract_state(self._window).get_mutable_value()
         )
         tip = self._tip_pose.Eval(context).translation()
-        window.push(self._force.Eval(context), tip)
+        stamp = (self._sample_time.Eval(context)[0] if self._sample_time.HasValue(context)
+                 else None)
+        window.push(self._force.Eval(context), tip, stamp)
         if not window.ready:
             return EventStatus.Succeeded()
         start = time.perf_counter()

@@ -188,3 +188,20 @@ def test_pose_at_interpolates_between_statuses_and_reports_the_gap():
     assert gap == pytest.approx(0.1) and pose.translation()[0] == 0.0
     pose, gap = pose_at(rows[:0], 1.0)
     assert pose is None and np.isnan(gap)
+
+
+def test_force_window_descent_speed_over_the_samples_own_stamps():
+    """Aligned by timestamp, consecutive force samples need not be one tick apart: v_z is
+    the height change over their stamps' interval, and a tick without a new sample
+    repeats the last v_z instead of reading a standstill."""
+    from craniodrill.systems.force_completion import ForceFeatureWindow
+
+    window = ForceFeatureWindow(window=8, rate_hz=20.0)
+    force = np.zeros(3)
+    for stamp, z in ((10.00, 0.0), (10.04, 4e-6), (10.10, 7e-6), (10.10, 7e-6)):
+        window.push(force, np.array([0.0, 0.0, z]), sample_time=stamp)
+    np.testing.assert_allclose(window.rows()[:, 6], [0.0, 1e-4, 5e-5, 5e-5])
+    plain = ForceFeatureWindow(window=8, rate_hz=20.0)  # the simulation's rule: one tick
+    for z in (0.0, 4e-6, 7e-6):
+        plain.push(force, np.array([0.0, 0.0, z]))
+    np.testing.assert_allclose(plain.rows()[:, 6], [0.0, 8e-5, 6e-5])
