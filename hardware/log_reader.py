@@ -28,3 +28,37 @@ def read_signal_log(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]
     finally:
         log.close()
     return {name: (np.array(t), np.array(v)) for name, (t, v) in samples.items()}
+
+
+def estimates_against_truth(controller_log: str | Path, truth_log: str | Path) -> dict:
+    """A hardware run's completion estimate held against the emulator's ground truth.
+
+    ``controller_log``: the controller's all-channel log (``lcm_all.lcm``: DRILL_STATUS's
+    ``c_*`` and ARM8_STATUS, stamped with the wall clock as they arrived);
+    ``truth_log``: the emulator's ``truth.lcm`` (``c_true`` on the emulator's clock).
+    ARM8_STATUS carries the emulator's clock (``utime``) and its arrival stamp the wall
+    clock, which maps one onto the other. Returns ``time`` (k,) on the emulator's clock,
+    s, and at each truth sample ``c_true`` (k, n) and the nearest-in-time DRILL_STATUS
+    ``c`` (k, n)."""
+    from drake import lcmt_iiwa_status
+
+    offsets, status_wall, status_c = [], [], []
+    log = lcm.EventLog(str(controller_log), "r")
+    try:
+        for event in iter(log.read_next_event, None):
+            if event.channel.startswith("ARM8_STATUS"):
+                utime = lcmt_iiwa_status.decode(event.data).utime
+                offsets.append((event.timestamp - utime) * 1e-6)
+            elif event.channel.startswith("DRILL_STATUS"):
+                message = lcmt_drake_signal.decode(event.data)
+                first = message.coord.index("c_000")
+                status_wall.append(event.timestamp * 1e-6)
+                status_c.append(message.val[first:])
+    finally:
+        log.close()
+    if not offsets or not status_wall:
+        raise ValueError(f"{controller_log}: needs ARM8_STATUS and DRILL_STATUS messages")
+    times, c_true = read_signal_log(truth_log)["c_true"]
+    on_emulator_clock = np.array(status_wall) - float(np.median(offsets))
+    nearest = np.abs(on_emulator_clock[None, :] - times[:, None]).argmin(axis=1)
+    return {"time": times, "c_true": c_true, "c": np.array(status_c)[nearest]}

@@ -205,3 +205,32 @@ def test_force_window_descent_speed_over_the_samples_own_stamps():
     for z in (0.0, 4e-6, 7e-6):
         plain.push(force, np.array([0.0, 0.0, z]))
     np.testing.assert_allclose(plain.rows()[:, 6], [0.0, 8e-5, 6e-5])
+
+
+def test_estimates_are_held_against_the_truth_on_the_emulators_clock(tmp_path):
+    from drake import lcmt_iiwa_status
+
+    from craniodrill.hardware.lcm_log import LcmLogWriter
+    from craniodrill.hardware.log_reader import estimates_against_truth
+    from craniodrill.systems.signal_logger import signal_channel
+
+    wall_offset = 1_000.0  # the emulator started 1000 s after the epoch of this test
+    with LcmLogWriter(tmp_path / "lcm_all.lcm") as log:
+        for k in range(0, 50):  # status at 10 Hz on the emulator's clock
+            t = 0.1 * k
+            status = lcmt_iiwa_status()
+            status.utime = int(t * 1e6)
+            log.write(int((t + wall_offset + 0.002) * 1e6), "ARM8_STATUS", status.encode())
+            c = np.full(4, t / 10.0)  # the estimate reads t / 10
+            log.write(int((t + wall_offset + 0.003) * 1e6), "DRILL_STATUS",
+                      status_message(t - 2.0, [0, 0, 0, np.nan], c).encode())
+    with LcmLogWriter(tmp_path / "truth.lcm") as truth:
+        for t in (1.0, 2.0, 3.0):
+            signal = status_message(t, [0, 0, 0, 0], np.full(4, t / 20.0))
+            signal.val, signal.coord = signal.val[6:], [str(i) for i in range(4)]
+            signal.dim = 4
+            truth.write(int(t * 1e6), signal_channel("c_true"), signal.encode())
+    compared = estimates_against_truth(tmp_path / "lcm_all.lcm", tmp_path / "truth.lcm")
+    np.testing.assert_allclose(compared["time"], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(compared["c_true"][:, 0], [0.05, 0.10, 0.15])
+    np.testing.assert_allclose(compared["c"][:, 0], [0.1, 0.2, 0.3])  # the status of that time
