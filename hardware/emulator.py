@@ -297,6 +297,7 @@ class EmulatorRun:
             "stop_reason": reason,
             "progress_at_stop": float(status.get("progress", np.nan)),
             "role": "sim-driver (ground truth)",
+            "perception_mode": None,  # the controller's, which the emulator does not know
             "controller_lost": self.controller_lost(),
         }
 
