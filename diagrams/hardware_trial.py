@@ -14,7 +14,8 @@ ground-truth outcome on its side.
 
 Every channel is logged as it arrives (``craniodrill.hardware.channel_log``: lcm-logger
 on the lab's multicast URL, ``lcm_all.lcm``; CAMERA frames one in
-``hardware.log_camera_every`` in ``camera.lcm``).
+``hardware.log_camera_every`` in ``camera.lcm``), and the controller's own signals to
+``signals.lcm`` as ``simulate`` writes them.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from tqdm import tqdm
 
 from craniodrill.diagrams.controller import TrialStart, add_controller
 from craniodrill.diagrams.scenario import Scenario, ScenarioError
-from craniodrill.diagrams.trial import TrialDiagram
+from craniodrill.diagrams.trial import SIGNAL_LOG, TrialDiagram, add_signal_logs
 from craniodrill.diagrams.workcell import NUM_ARM_JOINTS, make_arm_plant, tip_pose
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, ChannelLog
 from craniodrill.hardware.command_stream import CommandStreamer
@@ -187,14 +188,18 @@ def build_hardware_trial(
         command_times=streamer.publish_times if streamer is not None else None))
     builder.Connect(station.GetOutputPort("camera.frame_time"), probe.GetInputPort("frame_time"))
     builder.Connect(controller["ik"].GetOutputPort("q_cmd"), probe.GetInputPort("q_cmd_ik"))
-    log = None
+    log = signals = None
     if out_dir is not None:
         log = ChannelLog(lcm, out_dir, tuple(name + suffix for name in LOGGED_CHANNELS),
                          CAMERA_CHANNEL + suffix, scenario.hardware.log_camera_every)
+        # The controller's own signals, as `simulate` writes them (no ground truth here).
+        signals = add_signal_logs(builder, scenario, station, controller,
+                                  Path(out_dir) / SIGNAL_LOG,
+                                  force=station.GetOutputPort("force_sensor.force"))
     diagram = builder.Build()
     diagram.set_name("craniodrill_hardware")
-    return HardwareTrial(TrialDiagram(diagram, station, controller, None, start), scenario,
-                         stop, log, probe)
+    return HardwareTrial(TrialDiagram(diagram, station, controller, None, start, signals),
+                         scenario, stop, log, probe)
 
 
 class HardwareRun:
@@ -254,6 +259,8 @@ class HardwareRun:
     def close(self) -> None:
         if self.streamer is not None:
             self.streamer.stop()
+        if self.hardware.trial.log is not None:
+            self.hardware.trial.log.close()
         if self.hardware.log is not None:
             self.hardware.log.close()
 

@@ -105,13 +105,17 @@ def build_trial(
         sources = tap(builder, sources)
     controller = add_controller(builder, scenario, sources, start, replace)
     builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
-    log = _add_signal_logs(builder, scenario, station, world, controller, log_path)
+    log = add_signal_logs(builder, scenario, station, controller, log_path, world)
     diagram = builder.Build()
     diagram.set_name("craniodrill")
     return TrialDiagram(diagram, station, controller, world, start, log)
 
 
-def _add_signal_logs(builder, scenario, station, world, controller, log_path):
+def add_signal_logs(builder, scenario, station, controller, log_path, world=None,
+                    force=None):
+    """The run's signal log (``SIGNAL_LOG``): the controller's signals, and the world's
+    ground truth where there is a ``world`` (simulation). ``force``: the force port (the
+    world's sensor, or the hardware station's)."""
     if log_path is None or not scenario.simulation.log_lcm:
         return None
     writer = LcmLogWriter(log_path)
@@ -122,19 +126,20 @@ def _add_signal_logs(builder, scenario, station, world, controller, log_path):
         "q_cmd": controller.q_cmd,
         "tip": tip.get_output_port(),
         "tip_target": controller["spline"].GetOutputPort("tip_target"),
-        "force": world.force_sensor.GetOutputPort("force"),
+        "force": force if force is not None else world.force_sensor.GetOutputPort("force"),
         "status": controller["supervisor"].GetOutputPort("status"),
         "ik_status": controller["ik"].GetOutputPort("ik_status"),
-        "membrane_depth": world.specimen.GetOutputPort("membrane_depth"),
     }
     slow = {
         "c": controller["fusion"].GetOutputPort("c"),
         "z_points": controller["z_planner"].GetOutputPort("z_points"),
-        "c_true": world.specimen.GetOutputPort("completion_true"),
         # What fusion was given: the image's m points, and the LSTM's K points ahead
         # of the drill index that predicted them (image_force mode).
         "c_image": controller["image_completion"].GetOutputPort("c_image"),
     }
+    if world is not None:
+        fast["membrane_depth"] = world.specimen.GetOutputPort("membrane_depth")
+        slow["c_true"] = world.specimen.GetOutputPort("completion_true")
     if "force_completion" in controller.systems:
         for port in ("c_force", "c_force_valid", "drill_index"):
             slow[port] = controller["force_completion"].GetOutputPort(port)

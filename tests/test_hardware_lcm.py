@@ -21,13 +21,14 @@ from craniodrill.diagrams.hardware_trial import (
     wait_for_arm_status,
 )
 from craniodrill.diagrams.scenario import ScenarioError, load_scenario
-from craniodrill.diagrams.trial import trial_start
+from craniodrill.diagrams.trial import SIGNAL_LOG, trial_start
 from craniodrill.diagrams.workcell import make_arm_plant, tip_pose
 from craniodrill.diagrams.world import make_specimen_model
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG
 from craniodrill.hardware.drill_status import read_status
 from craniodrill.hardware.emulator import EmulatorRun
 from craniodrill.hardware.lcm_camera import encode_image_array
+from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.systems.supervisor import DONE, DRILLING, REASONS
 
 STEP = 0.005  # s, both sides advance in these steps (the command period)
@@ -219,6 +220,10 @@ def test_controller_and_emulator_stepped_together_over_lcm(tmp_path):
     channels = {event.channel for event in iter(log.read_next_event, None)}
     log.close()
     assert {"ARM8_STATUS", "ARM8_COMMAND", "FORCE_SENSOR", "CAMERA", "DRILL_STATUS"} <= channels
+    # And the controller's own signals, as a simulated run writes them.
+    signals = read_signal_log(tmp_path / SIGNAL_LOG)
+    assert {"q", "q_cmd", "tip", "force", "status", "c", "c_image"} <= set(signals)
+    assert "c_true" not in signals  # no ground truth on the controller's side
 
 
 def test_a_dry_run_never_commands_motion():
