@@ -34,8 +34,9 @@ ones; the ``input_monitor`` latches any fault for the supervisor.
     - station.alignment_gap
 
 ``arm.position_sent``: what the command gate let out (8). ``camera.frame_time``: the
-latest frame's own timestamp (1, s); ``force_sensor.sample_time``: the latest force
-sample's (1, s). ``station.fault``: the input
+latest frame's own timestamp (1, s); ``force_sensor.sample_time``: the time
+``force_sensor.tool_pose`` is for (the latest force sample's stamp, clamped into the
+status history; 1, s). ``station.fault``: the input
 monitor's latched fault (1, reason index, 0 = none); ``station.skew``: force − arm and
 frame − arm timestamps (2, s). ``camera.tool_pose`` / ``force_sensor.tool_pose``: the tip
 pose at the latest frame's / force sample's own timestamp (``time_alignment``);
@@ -266,7 +267,6 @@ def make_hardware_station(
     force = builder.AddNamedSystem("force_sensor", ForceTorqueReceiver())
     builder.Connect(force_subscriber.get_output_port(), force.get_input_port(0))
     builder.ExportOutput(force.GetOutputPort("force"), "force_sensor.force")
-    builder.ExportOutput(force.GetOutputPort("force_time"), "force_sensor.sample_time")
 
     camera_config = scenario.perception.camera
     if config.camera_source == "capture":
@@ -313,6 +313,8 @@ def make_hardware_station(
     builder.Connect(force.GetOutputPort("force_time"), alignment.GetInputPort("force_time"))
     builder.ExportOutput(alignment.GetOutputPort("tool_pose_at_frame"), "camera.tool_pose")
     builder.ExportOutput(alignment.GetOutputPort("tool_pose_at_force"), "force_sensor.tool_pose")
+    builder.ExportOutput(alignment.GetOutputPort("pose_time_at_force"),
+                         "force_sensor.sample_time")
     builder.ExportOutput(alignment.GetOutputPort("alignment_gap"), "station.alignment_gap")
 
     station = builder.Build()

@@ -60,13 +60,17 @@ class TimeAlignment(LeafSystem):
         output_ports:
         - tool_pose_at_frame
         - tool_pose_at_force
+        - pose_time_at_force
         - alignment_gap
 
     ``arm_time``, ``frame_time``, ``force_time``: 1, s, the sources' timestamps of their
     latest good messages. ``tool_pose``: abstract RigidTransform X_R_tip from the latest
     status. Outputs: the tip pose at the frame's / the force sample's stamp (abstract
-    RigidTransform); ``alignment_gap`` (2, s: how far each stamp lay outside the history;
-    0 inside it, NaN before any data). The history is a ring buffer in discrete state
+    RigidTransform); ``pose_time_at_force`` (1, s): the time that pose is for, the force
+    stamp clamped into the history (a sample newer than every status gets the newest
+    pose, and this says so: a descent speed over these times stays true);
+    ``alignment_gap`` (2, s: how far each stamp lay outside the history; 0 inside it, NaN
+    before any data). The history is a ring buffer in discrete state
     (``history_s`` of statuses at ``status_rate_hz``).
     """
 
@@ -93,6 +97,11 @@ class TimeAlignment(LeafSystem):
                     self.xd_ticket(), self.input_port_ticket(port.get_index()),
                     self.input_port_ticket(self._tool_pose.get_index())},
             )
+        self.DeclareVectorOutputPort(
+            "pose_time_at_force", 1, self._calc_pose_time,
+            prerequisites_of_calc={
+                self.xd_ticket(), self.input_port_ticket(self._force_time.get_index())},
+        )
         self.DeclareVectorOutputPort(
             "alignment_gap", 2, lambda context, output: output.SetFromVector(
                 [self._pose_at(context, self._frame_time)[1],
@@ -126,6 +135,14 @@ class TimeAlignment(LeafSystem):
             vector.SetAtIndex(start + offset, value)
         vector.SetAtIndex(0, min(stored + 1, self._capacity))
         vector.SetAtIndex(1, (head + 1) % self._capacity)
+
+    def _calc_pose_time(self, context, output) -> None:
+        rows = self.rows(context)
+        stamp = self._force_time.Eval(context)[0]
+        if len(rows) == 0 or not np.isfinite(stamp):
+            output.SetFromVector([np.nan])
+            return
+        output.SetFromVector([float(np.clip(stamp, rows[0, 0], rows[-1, 0]))])
 
     def _pose_at(self, context, port) -> tuple[RigidTransform, float]:
         pose, gap = pose_at(self.rows(context), port.Eval(context)[0])

@@ -116,8 +116,8 @@ class ForceCompletion(LeafSystem):
 
     - ``force`` (3, N): the force sensor's latest sample (force on the specimen, F_R).
     - ``tip_pose`` (abstract ``RigidTransform`` X_R_tip): the drill tip in F_R.
-    - ``sample_time`` (1, s, optional): the force sample's own timestamp, where
-      ``tip_pose`` is the pose at that stamp (hardware); v_z then uses the stamps'
+    - ``sample_time`` (1, s, optional): the time ``tip_pose`` was measured at (hardware:
+      the pose aligned to the force sample's stamp); v_z then uses these times'
       interval (``ForceFeatureWindow.push``).
     - ``c_force`` (K, 1): predicted completion in [0, 1]; element k is the completion at
       the drill at t + (k+1)/f, i.e. at the trajectory point k+1 ahead of the drill's

@@ -259,6 +259,27 @@ def test_force_and_frames_get_the_tip_pose_at_their_own_timestamps():
     assert gap[1] == 0.0  # the force stamp lies inside the status history
     skew = station.GetOutputPort("station.skew").Eval(context)
     assert skew[0] == pytest.approx(-0.04, abs=0.01)
+    # The force branch is told the time its pose is for: here the force stamp itself.
+    assert station.GetOutputPort("force_sensor.sample_time").Eval(context)[0] == force_stamp
+
+
+def test_a_force_sample_newer_than_every_status_gets_the_newest_pose_and_its_time():
+    scenario = _scenario()
+    lcm = DrakeLcm("memq://")
+    lab = ScriptedLab(lcm, _start_posture(scenario), force_clock_lag=-0.04)  # 40 ms ahead
+    run = _run_with_lab(scenario, lab, 1.0, dry_run=True)
+    station = run.hardware.trial.station
+    context = station.GetMyContextFromRoot(run.root)
+    receiver = station.GetSubsystemByName("arm.status_receiver")
+    arm_time = receiver.GetOutputPort("arm_time").Eval(
+        receiver.GetMyContextFromRoot(run.root))[0]
+    # The newest status in the alignment's history: at most one status (5 ms) behind the
+    # receiver, which the history reads a step later.
+    newest = station.GetSubsystemByName("time_alignment").rows(
+        station.GetSubsystemByName("time_alignment").GetMyContextFromRoot(run.root))[-1, 0]
+    assert station.GetOutputPort("force_sensor.sample_time").Eval(context)[0] == newest
+    assert arm_time - 0.0051 <= newest <= arm_time
+    assert station.GetOutputPort("station.alignment_gap").Eval(context)[1] > 0.03
 
 
 def test_a_full_trial_over_lcm_succeeds_by_the_emulators_ground_truth():
