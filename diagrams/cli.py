@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -67,6 +68,17 @@ def _make_parser() -> argparse.ArgumentParser:
                             help="LCM URL (default lcm.url)")
     sim_driver.add_argument("--out", metavar="DIR", default="runs/sim_driver",
                             help="output folder for the ground-truth summary.json")
+
+    replay = commands.add_parser(
+        "replay", help="re-run the controller on a hardware run's LCM log and compare its "
+        "completion estimates")
+    replay.add_argument("log", metavar="LOG",
+                        help="the run's folder (lcm_all.lcm, camera.lcm) or its lcm_all.lcm")
+    _add_scenario_arguments(replay)
+    replay.add_argument("--truth", metavar="FILE", default=None,
+                        help="the emulator's truth.lcm, to hold both runs' estimates against")
+    replay.add_argument("--out", metavar="DIR", default="runs/replay",
+                        help="output folder for the replay's logs and summary.json")
 
     jog = commands.add_parser(
         "jog", help="jog the drill tip from the keyboard in tool-frame steps (over LCM)")
@@ -151,6 +163,13 @@ def _make_parser() -> argparse.ArgumentParser:
                              help="loss weight 1 + W * target: stress high completion")
     train_force.add_argument("--time-limit", type=float, default=1500.0,
                              help="stop training after this many seconds (default 25 min)")
+    train_force.add_argument("--height-jitter", type=float, default=None, metavar="M",
+                             help="largest std of the tip-height noise added to training "
+                             "windows, m (default ForceTrainingConfig's, 5e-6; 0: none)")
+    train_force.add_argument("--ignore-input", dest="ignored_inputs", action="append",
+                             default=[], metavar="CHANNEL",
+                             choices=("force_x", "force_y", "force_z", "x", "y", "z", "v_z"),
+                             help="an input channel the network does not see (repeatable)")
 
     calibrate = commands.add_parser(
         "calibrate", help="fit a checkpoint's progress-bar calibration (val split or trials)"
@@ -288,6 +307,26 @@ def _hardware(args: argparse.Namespace) -> int:
         summary = run_hardware(scenario, args.lcm_url, dry_run=args.dry_run,
                                out_dir=Path(args.out))
     except (HardwareError, CaptureError) as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from craniodrill.hardware.replay import SCENARIO_FILE, ReplayError, replay_run
+
+    run_dir = Path(args.log)
+    if run_dir.is_file():
+        run_dir = run_dir.parent
+    # The run's own scenario (`hardware --out` saves it) unless one is given.
+    recorded = run_dir / SCENARIO_FILE
+    scenario_file = args.scenario or (str(recorded) if recorded.is_file() else None)
+    scenario = load_scenario(scenario_file, args.overrides)
+    try:
+        summary = replay_run(scenario, run_dir, Path(args.out),
+                             Path(args.truth) if args.truth else None)
+    except ReplayError as error:
         print(f"craniodrill: {error}", file=sys.stderr)
         return 1
     print(json.dumps(summary, indent=2))
@@ -440,6 +479,15 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _force_training_config(args: argparse.Namespace):
+    from craniodrill.perception.force_lstm import ForceTrainingConfig
+
+    config = ForceTrainingConfig(top_weight=args.top_weight)
+    if args.height_jitter is not None:
+        config = dataclasses.replace(config, height_jitter_m=args.height_jitter)
+    return config
+
+
 def _train_force(args: argparse.Namespace) -> int:
     data, out = _network_paths(args, "force", args.weights)
     if any(_no_dataset(folder, "force", args.kind) for folder in data):
@@ -452,7 +500,7 @@ def _train_force(args: argparse.Namespace) -> int:
                   f"{wanted} trials recorded (an interrupted recording; the same `dataset "
                   f"force` command finishes it)", file=sys.stderr)
     from craniodrill.perception.force_lstm import (
-        ForceTrainingConfig,
+        ForceLstmConfig,
         accuracy_curve,
         load_force_lstm,
         train_force_lstm,
@@ -462,7 +510,9 @@ def _train_force(args: argparse.Namespace) -> int:
     try:
         metadata = train_force_lstm(data, out, steps=args.steps, seed=args.seed,
                                     time_limit_s=args.time_limit,
-                                    train_config=ForceTrainingConfig(top_weight=args.top_weight))
+                                    config=ForceLstmConfig(
+                                        ignored_inputs=tuple(args.ignored_inputs)),
+                                    train_config=_force_training_config(args))
         # A first fit of acc(dt) on the val split, so the weights work in fusion at once;
         # `evaluate force` replaces it with the held-out test split's.
         fit = accuracy_curve(load_force_lstm(out), data, split="val")
@@ -656,6 +706,7 @@ _COMMANDS = {
     "inspect": _inspect,
     "hardware": _hardware,
     "sim-driver": _sim_driver,
+    "replay": _replay,
     "jog": _jog,
     "benchmark": _benchmark,
     "sweep": _sweep,

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from drake import lcmt_drake_signal, lcmt_iiwa_status
+from pydrake.common.yaml import yaml_dump_typed
 from pydrake.lcm import DrakeLcm, DrakeLcmInterface
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
@@ -39,7 +40,7 @@ from craniodrill.diagrams.controller import TrialStart, add_controller
 from craniodrill.diagrams.scenario import Scenario, ScenarioError
 from craniodrill.diagrams.trial import SIGNAL_LOG, TrialDiagram, add_signal_logs
 from craniodrill.diagrams.workcell import NUM_ARM_JOINTS, make_arm_plant, tip_pose
-from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, ChannelLog
+from craniodrill.hardware.channel_log import SCENARIO_FILE, ChannelLog
 from craniodrill.hardware.command_stream import CommandStreamer
 from craniodrill.hardware.drill_status import (
     DRILL_STATUS_CHANNEL,
@@ -58,7 +59,7 @@ from craniodrill.hardware.station import (
 from craniodrill.hardware.timing import TimingProbe, loop_timing
 from craniodrill.systems.supervisor import DONE, REASONS
 
-__all__ = ["ALL_CHANNELS_LOG", "HardwareError", "HardwareRun", "run_hardware"]
+__all__ = ["HardwareError", "HardwareRun", "run_hardware"]
 LOGGED_CHANNELS = (ARM_STATUS_CHANNEL, ARM_COMMAND_CHANNEL, FORCE_SENSOR_CHANNEL, CAMERA_CHANNEL,
                    DRILL_STATUS_CHANNEL, DRILL_STOP_CHANNEL)
 
@@ -143,11 +144,11 @@ class HardwareTrial:
 def build_hardware_trial(
     scenario: Scenario, lcm: DrakeLcmInterface, q_measured: np.ndarray,
     dry_run: bool = False, out_dir: Path | None = None, capture=None,
-    streamer: CommandStreamer | None = None,
+    streamer: CommandStreamer | None = None, log_clock: Callable[[], float] = time.time,
 ) -> HardwareTrial:
     """The hardware diagram: station on ``lcm`` + the controller started from
-    ``q_measured`` + DRILL_STATUS / DRILL_STOP (+ the all-channel log in ``out_dir``).
-    ``streamer``: see ``make_hardware_station``."""
+    ``q_measured`` + DRILL_STATUS / DRILL_STOP (+ the all-channel log in ``out_dir``,
+    stamped by ``log_clock``). ``streamer``: see ``make_hardware_station``."""
     check_hardware_scenario(scenario)
     scenario, start = start_from_measured_pose(scenario, q_measured)
     # Freshness of the lab's inputs is judged from their timestamps by the station's
@@ -191,7 +192,8 @@ def build_hardware_trial(
     log = signals = None
     if out_dir is not None:
         log = ChannelLog(lcm, out_dir, tuple(name + suffix for name in LOGGED_CHANNELS),
-                         CAMERA_CHANNEL + suffix, scenario.hardware.log_camera_every)
+                         CAMERA_CHANNEL + suffix, scenario.hardware.log_camera_every,
+                         clock=log_clock)
         # The controller's own signals, as `simulate` writes them (no ground truth here).
         signals = add_signal_logs(builder, scenario, station, controller,
                                   Path(out_dir) / SIGNAL_LOG,
@@ -204,11 +206,14 @@ def build_hardware_trial(
 
 class HardwareRun:
     """Steps the hardware diagram: ``step_to(t)``; ``finished`` once the supervisor is
-    done; ``summary()`` is the controller's judgement."""
+    done; ``summary()`` is the controller's judgement. ``log_clock`` stamps the
+    all-channel log where this process writes it (memq): by default the wall clock in
+    real time and the simulated clock when stepped."""
 
     def __init__(self, scenario: Scenario, lcm: DrakeLcmInterface, dry_run: bool = False,
                  out_dir: Path | None = None, realtime: bool = False,
-                 pump: Callable[[], None] | None = None, capture=None):
+                 pump: Callable[[], None] | None = None, capture=None,
+                 log_clock: Callable[[], float] | None = None):
         check_hardware_scenario(scenario)  # before waiting on the lab
         suffix = scenario.lcm.channel_suffix
         first = wait_for_arm_status(lcm, ARM_STATUS_CHANNEL + suffix,
@@ -221,8 +226,13 @@ class HardwareRun:
                 and scenario.hardware.command_stream == "process"):
             self.streamer = CommandStreamer(lcm.get_lcm_url(), ARM_COMMAND_CHANNEL + suffix,
                                             scenario.hardware.command_rate_hz, self.q_start)
+        if log_clock is None and not realtime:
+            # Stepped: the log is stamped on the simulated clock (from the wall clock at
+            # start), so arrival stamps keep the controller's timeline (``replay``).
+            epoch = float(int(time.time()))
+            log_clock = lambda: epoch + self.root.get_time()  # noqa: E731
         self.hardware = build_hardware_trial(scenario, lcm, self.q_start, dry_run, out_dir,
-                                             capture, self.streamer)
+                                             capture, self.streamer, log_clock or time.time)
         self.scenario = self.hardware.scenario
         diagram = self.hardware.trial.diagram
         self.simulator = Simulator(diagram)
@@ -315,6 +325,9 @@ def run_hardware(scenario: Scenario, lcm_url: str | None = None, dry_run: bool =
     supervisor is done (or ``simulation.max_time_s``, or Ctrl-C: a protective stop is
     the lab's DRILL_STOP; Ctrl-C here stops commanding, and the arm driver holds)."""
     lcm = DrakeLcm(lcm_url or scenario.lcm.url)
+    if out_dir is not None:  # what `craniodrill replay` re-runs the log with
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / SCENARIO_FILE).write_text(yaml_dump_typed(scenario))
     run = HardwareRun(scenario, lcm, dry_run=dry_run, out_dir=out_dir, realtime=True)
     end = scenario.simulation.max_time_s
     try:

@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pydrake.lcm import DrakeLcmInterface
@@ -27,6 +28,7 @@ from craniodrill.hardware.lcm_log import LcmLogWriter
 
 ALL_CHANNELS_LOG = "lcm_all.lcm"
 CAMERA_LOG = "camera.lcm"
+SCENARIO_FILE = "scenario.yaml"  # the scenario a hardware run ran (for `replay`)
 
 
 def lcm_logger_executable() -> str | None:
@@ -36,8 +38,14 @@ def lcm_logger_executable() -> str | None:
 
 
 class ChannelLog:
+    """``clock``: the stamp (s) a message gets when this process records it; the wall
+    clock by default (a replay passes its simulated clock on the original's wall
+    clock)."""
+
     def __init__(self, lcm: DrakeLcmInterface, out_dir: Path, channels: tuple[str, ...],
-                 camera_channel: str, camera_every: int):
+                 camera_channel: str, camera_every: int,
+                 clock: Callable[[], float] = time.time):
+        self._clock = clock
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.path = out_dir / ALL_CHANNELS_LOG
@@ -75,7 +83,7 @@ class ChannelLog:
                     camera_frames[0] += 1
                     if (camera_frames[0] - 1) % camera_every:
                         return
-                writer.write(int(time.time() * 1e6), channel, data)
+                writer.write(int(round(self._clock() * 1e6)), channel, data)
 
             return record
 

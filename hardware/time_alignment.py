@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 
 ROW = 13  # stamp, translation (3), rotation matrix (9, row-major)
 
@@ -86,6 +86,12 @@ class TimeAlignment(LeafSystem):
         initial = np.full(2 + self._capacity * ROW, np.nan)
         initial[:2] = 0.0
         self._history = self.DeclareDiscreteState(initial)
+        # The history oldest first, computed once per state for all four outputs.
+        self._ordered = self.DeclareCacheEntry(
+            "history_oldest_first", ValueProducer(
+                allocate=lambda: AbstractValue.Make(np.zeros((0, ROW))),
+                calc=lambda context, value: value.set_value(self._ordered_rows(context))),
+            {self.xd_ticket()})
         self.DeclarePerStepDiscreteUpdateEvent(self._record)
         for name, port in (("tool_pose_at_frame", self._frame_time),
                            ("tool_pose_at_force", self._force_time)):
@@ -113,11 +119,14 @@ class TimeAlignment(LeafSystem):
 
     def rows(self, context) -> np.ndarray:
         """The history, oldest first (k x ROW)."""
+        return self._ordered.Eval(context)
+
+    def _ordered_rows(self, context) -> np.ndarray:
         x = context.get_discrete_state(self._history).value()
         stored, head = int(x[0]), int(x[1])
         table = x[2:].reshape(self._capacity, ROW)
         if stored < self._capacity:
-            return table[:stored]
+            return table[:stored].copy()
         return np.roll(table, -head, axis=0)
 
     def _record(self, context, discrete_state) -> None:
