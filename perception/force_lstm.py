@@ -92,6 +92,7 @@ INDEX = "index.json"
 CHANNELS = ("force_x", "force_y", "force_z", "x", "y", "z", "v_z", "completion")
 N_INPUTS = 7
 Z_COLUMN = 5
+V_Z_COLUMN = 6
 COMPLETION_COLUMN = 7
 
 
@@ -108,6 +109,12 @@ class ForceLstmConfig:
     # Output k also reads the hidden state and inputs at window sample k: where the drill
     # passed that point one turn ago (module docstring, "turn-aligned head"), -
     turn_aligned: bool = True
+    # Input channels (names of CHANNELS[:7]) the network does not see: zero after
+    # normalisation. In the closed loop the height and descent speed also carry the
+    # planner's own answer to earlier estimates (a point estimated cut is no longer
+    # lowered and stands above its neighbours, and the drill rides over it), so a network
+    # that reads them can confirm itself (README, *Force-based completion*), -
+    ignored_inputs: tuple[str, ...] = ()
 
 
 @dataclass
@@ -125,6 +132,11 @@ class ForceTrainingConfig:
     norm_windows: int = 4096  # most training windows the normalisation is taken from, 1
     threads: int = 1  # torch threads while training (2 measured slower here), 1
     grad_clip: float = 1.0  # gradient norm clip, 1
+    # Training windows get white noise on the tip height, of a standard deviation drawn
+    # per window from U(0, height_jitter_m), and v_z the noise's difference (``jitter_height``):
+    # a real-time arm's measured height wiggles by a few um (the LCM emulator's did by
+    # 1-4 um, which a network trained on a stepped simulation read as drilling), m
+    height_jitter_m: float = 5e-6
 
 
 # -- windows -------------------------------------------------------------------------------
@@ -217,6 +229,12 @@ class ForceLstm(nn.Module):
         # float64: positions in m and their differences need more than float32's digits.
         self.register_buffer("input_mean", torch.zeros(N_INPUTS, dtype=torch.float64))
         self.register_buffer("input_std", torch.ones(N_INPUTS, dtype=torch.float64))
+        unknown = set(c.ignored_inputs) - set(CHANNELS[:N_INPUTS])
+        if unknown:
+            raise ValueError(f"ignored_inputs: unknown channel(s) {sorted(unknown)}; the inputs "
+                             f"are {list(CHANNELS[:N_INPUTS])}")
+        self._seen = torch.tensor([name not in c.ignored_inputs for name in CHANNELS[:N_INPUTS]],
+                                  dtype=torch.float32)
         self.metadata: dict = {}
 
     def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
@@ -229,7 +247,8 @@ class ForceLstm(nn.Module):
         if self.config.z_relative_to_last:
             z = x[..., Z_COLUMN] - x[..., -1:, Z_COLUMN]
             x = torch.cat([x[..., :Z_COLUMN], z[..., None], x[..., Z_COLUMN + 1 :]], dim=-1)
-        return ((x - self.input_mean) / self.input_std).to(torch.float32)
+        normalised = ((x - self.input_mean) / self.input_std).to(torch.float32)
+        return normalised * self._seen if self.config.ignored_inputs else normalised
 
     def logits(self, windows: torch.Tensor) -> torch.Tensor:
         inputs = self.normalise(windows)
@@ -409,13 +428,28 @@ def _split_error_path(dataset_dir: DatasetDirs) -> str:
     return ", ".join(str(folder / INDEX) for folder in dataset_dirs(dataset_dir))
 
 
+def jitter_height(window: np.ndarray, sigma_m: float, rate_hz: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """A copy of one window (L, 7) whose tip height carries white noise of std
+    ``sigma_m`` (m) and whose v_z is the noisy height's backward difference: the noise
+    e_0..e_L on L + 1 samples, z_k += e_{k+1}, v_z_k += (e_{k+1} - e_k) * rate_hz."""
+    noise = rng.normal(0.0, sigma_m, size=len(window) + 1)
+    jittered = np.array(window, dtype=float)
+    jittered[:, Z_COLUMN] += noise[1:]
+    jittered[:, V_Z_COLUMN] += np.diff(noise) * rate_hz
+    return jittered
+
+
 class WindowSampler:
     """Random training windows drawn from a split's trials without materialising them
-    all (a 5000-row trial has ~4600 overlapping windows)."""
+    all (a 5000-row trial has ~4600 overlapping windows); ``height_jitter_m`` > 0 adds
+    ``jitter_height`` noise of a per-window std from U(0, height_jitter_m)."""
 
-    def __init__(self, trials: list[np.ndarray], config: ForceLstmConfig, seed: int):
+    def __init__(self, trials: list[np.ndarray], config: ForceLstmConfig, seed: int,
+                 height_jitter_m: float = 0.0):
         self._trials = trials
         self._config = config
+        self._height_jitter_m = float(height_jitter_m)
         self._index = [
             (t, s)
             for t, sequence in enumerate(trials)
@@ -435,7 +469,11 @@ class WindowSampler:
                 self._trials[trial], np.array([start]), self._config.window,
                 self._config.horizon,
             )
-            inputs.append(x[0])
+            window = x[0]
+            if self._height_jitter_m > 0:
+                window = jitter_height(window, self._rng.uniform(0.0, self._height_jitter_m),
+                                       self._config.rate_hz, self._rng)
+            inputs.append(window)
             targets.append(y[0])
         return np.stack(inputs), np.stack(targets)
 
@@ -508,7 +546,8 @@ def train_force_lstm(
     try:
         torch.manual_seed(seed)
         kind = dataset_kind(dataset_dir)
-        sampler = WindowSampler(load_trials(dataset_dir, "train"), config, seed)
+        sampler = WindowSampler(load_trials(dataset_dir, "train"), config, seed,
+                                train_config.height_jitter_m)
         if len(sampler) == 0:
             raise ValueError(
                 f"{_split_error_path(dataset_dir)}: no training window (trials shorter than "

@@ -23,6 +23,7 @@ from craniodrill.perception.force_lstm import (
     force_blind_level,
     force_loss,
     horizon_times,
+    jitter_height,
     load_force_lstm,
     measure_lstm_ms,
     normalisation_of,
@@ -356,3 +357,44 @@ def test_force_loss_weights_high_targets_by_top_weight():
                                    rtol=1e-6)
         np.testing.assert_allclose(float(force_loss(model, inputs, targets, 0.05)),
                                    float(plain.mean()), rtol=1e-6)
+
+
+def test_height_jitter_moves_only_the_height_and_its_descent_speed_consistently():
+    rng = np.random.default_rng(3)
+    window = rng.normal(size=(320, 7))
+    jittered = jitter_height(window, 2e-6, 20.0, np.random.default_rng(5))
+    noise = np.random.default_rng(5).normal(0.0, 2e-6, size=321)
+    np.testing.assert_array_equal(jittered[:, :5], window[:, :5])
+    np.testing.assert_allclose(jittered[:, 5] - window[:, 5], noise[1:], rtol=0, atol=1e-15)
+    # v_z gains exactly the backward difference of the added height, at 20 Hz.
+    np.testing.assert_allclose(jittered[:, 6] - window[:, 6], np.diff(noise) * 20.0,
+                               rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(jitter_height(window, 0.0, 20.0, rng), window)
+
+
+def test_the_sampler_jitters_training_windows_only_when_asked():
+    from craniodrill.perception.force_lstm import WindowSampler
+
+    config = ForceLstmConfig(window=40, horizon=10)
+    trial = np.random.default_rng(0).normal(size=(200, 8))
+    clean = WindowSampler([trial], config, seed=1).sample(16)
+    noisy = WindowSampler([trial], config, seed=1, height_jitter_m=5e-6).sample(16)
+    np.testing.assert_array_equal(noisy[1], clean[1])  # targets untouched
+    np.testing.assert_array_equal(noisy[0][..., :5], clean[0][..., :5])
+    height_noise = noisy[0][..., 5] - clean[0][..., 5]
+    assert 0 < np.abs(height_noise).max() < 5 * 5e-6
+    assert ForceTrainingConfig().height_jitter_m == 5e-6
+
+
+def test_an_ignored_input_cannot_change_the_prediction():
+    torch.manual_seed(0)
+    model = ForceLstm(ForceLstmConfig(window=40, horizon=10, ignored_inputs=("v_z", "z")))
+    windows = np.random.default_rng(1).normal(size=(3, 40, 7))
+    other = windows.copy()
+    other[..., 5:7] = np.random.default_rng(2).normal(size=(3, 40, 2)) * 1e3
+    np.testing.assert_array_equal(predict_batch(model, windows), predict_batch(model, other))
+    changed = windows.copy()
+    changed[..., 2] += 1.0  # a channel it sees
+    assert np.abs(predict_batch(model, changed) - predict_batch(model, windows)).max() > 1e-6
+    with pytest.raises(ValueError, match="unknown channel.*'speed'"):
+        ForceLstm(ForceLstmConfig(ignored_inputs=("speed",)))
