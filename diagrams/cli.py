@@ -109,6 +109,23 @@ def _make_parser() -> argparse.ArgumentParser:
                        default=[], help="scenario override applied to every trial")
     sweep.add_argument("--out", metavar="DIR", default="runs/sweep")
 
+    ablation = commands.add_parser(
+        "ablation", help="the paper's ablation: image only, + force, + plane fitting, full, "
+        "over N seeded specimens (ablation.json/.md/.csv/.png)")
+    ablation.add_argument("--kind", choices=("egg", "mouse"), default="egg")
+    ablation.add_argument("--trials", type=int, default=20, help="specimens a setting")
+    ablation.add_argument("--first-seed", type=int, default=0)
+    ablation.add_argument("--settings", nargs="+", metavar="NAME",
+                          help="image_only image_force image_plane full (default: all four "
+                          "for eggs, full for mice)")
+    ablation.add_argument("--workers", type=int, default=2, help="local trial processes")
+    ablation.add_argument("--executor", metavar="ADDR", default=None,
+                          help="a dask.distributed scheduler, e.g. tcp://host:8786 (default: "
+                          "the local process pool)")
+    ablation.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
+                          default=[], help="scenario override applied to every trial")
+    ablation.add_argument("--out", metavar="DIR", default="runs/ablation")
+
     dataset = commands.add_parser(
         "dataset", help="record a training dataset from simulated trials"
     )
@@ -370,6 +387,24 @@ def _sweep(args: argparse.Namespace) -> int:
     report = run_sweep(args.kind, args.trials, args.overrides, args.workers, Path(args.out),
                        args.first_seed)
     print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.ablation import SETTINGS, run_ablation
+
+    load_scenario(overrides=args.overrides)  # one-line errors before any process starts
+    unknown = [name for name in args.settings or () if name not in SETTINGS]
+    if unknown:
+        print(f"craniodrill: --settings: unknown {unknown}; the settings are "
+              f"{list(SETTINGS)}", file=sys.stderr)
+        return EXIT_USAGE
+    report = run_ablation(args.kind, args.trials, Path(args.out), args.settings, args.workers,
+                          args.executor, args.first_seed, args.overrides)
+    print(json.dumps({name: {key: row[key] for key in (
+        "n", "success_rate", "under_drill_rate", "over_drill_model_rate",
+        "over_drill_intervened_rate", "mean_time_min", "time_p_value_vs_baseline")}
+        for name, row in report["settings"].items()}, indent=2))
     return 0
 
 
@@ -710,6 +745,7 @@ _COMMANDS = {
     "jog": _jog,
     "benchmark": _benchmark,
     "sweep": _sweep,
+    "ablation": _ablation,
     "dataset": _dataset,
     "train": _train,
     "calibrate": _calibrate,
