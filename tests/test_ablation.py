@@ -14,7 +14,6 @@ from scipy import stats
 
 from craniodrill.diagrams.ablation import (
     SETTINGS,
-    run_ablation,
     run_trials,
     setting_row,
     time_p_value,
