@@ -51,7 +51,7 @@ class ReplayError(ValueError):
 class RecordedRun:
     """A hardware run's inputs and outputs as logged: ``inputs`` the messages the
     controller received, (controller time s, channel, bytes), in arrival order;
-    ``status`` the DRILL_STATUS it published, (controller time s, c (n,))."""
+    ``status_times`` (k,) s and ``status_c`` (k, n) the DRILL_STATUS it published."""
 
     inputs: list[tuple[float, str, bytes]]
     status_times: np.ndarray
