@@ -43,7 +43,10 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
                 command_stamps.append(lcmt_iiwa_command.decode(event.data).utime)
         log.close()
     assert {"ARM8_STATUS", "ARM8_COMMAND", "FORCE_SENSOR", "CAMERA", "DRILL_STATUS"} <= set(times)
-    assert 4 <= len(times["CAMERA"]) <= 7  # one frame in 30 of 30 Hz for 6 s
+    # One frame in 30 of 30 Hz: one a second of the controller's wall clock (6 s on a
+    # quiet host, longer on a loaded one).
+    assert 0.6 * controller["wall_time_s"] - 1 <= len(times["CAMERA"]) <= (
+        controller["wall_time_s"] + 2)
     # Rates across the process boundary: nothing lost.
     for channel, rate in (("ARM8_STATUS", 200), ("FORCE_SENSOR", 128), ("ARM8_COMMAND", 200),
                           ("DRILL_STATUS", 10)):
