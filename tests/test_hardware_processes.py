@@ -7,12 +7,20 @@ from __future__ import annotations
 import lcm as lcm_python
 import numpy as np
 import pytest
-from drake import lcmt_iiwa_command
+from drake import lcmt_drake_signal, lcmt_force_torque, lcmt_iiwa_command, lcmt_iiwa_status
 
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, CAMERA_LOG
 from craniodrill.hardware.emulator import TRUTH_LOG
 from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.hardware.loopback import namespace_available, run_controller_and_emulator
+
+STALENESS_STOPS = ("stale_arm", "stale_force", "camera_lost")
+SENDER_STAMP = {
+    "ARM8_STATUS": lambda data: lcmt_iiwa_status.decode(data).utime,
+    "ARM8_COMMAND": lambda data: lcmt_iiwa_command.decode(data).utime,
+    "FORCE_SENSOR": lambda data: lcmt_force_torque.decode(data).timestamp,
+    "DRILL_STATUS": lambda data: lcmt_drake_signal.decode(data).timestamp,
+}
 
 
 @pytest.mark.skipif(not namespace_available(),
@@ -22,6 +30,14 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
         tmp_path, 6.0, ["perception.mode=image", "perception.image_threads=1"], timeout_s=240)
     assert run.returncode == 0, run.logs()
     controller, emulator = run.controller, run.emulator
+    if controller["stop_reason"] in STALENESS_STOPS and controller["realtime_factor"] < 0.8:
+        # On a host whose CPU is taken by others (45 % steal in one CI run) a process can
+        # be off the CPU for longer than the 0.1 s staleness limit. The controller must
+        # then stop the arm, and it did; the rest needs a host that keeps up.
+        assert controller["outcome"] == "protective_stop", controller
+        pytest.skip(f"host too loaded for a real-time run: controller at "
+                    f"{controller['realtime_factor']:.2f}x real time made the protective stop "
+                    f"{controller['stop_reason']!r} at {controller['simulated_time_s']:.1f} s")
     assert controller["stop_reason"] == "none" and controller["outcome"] == "timeout", controller
     assert controller["simulated_time_s"] == pytest.approx(6.0, abs=0.01)
     # Paced by the wall clock: never ahead of it. How far it falls behind is the host's
@@ -33,25 +49,32 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     truth = read_signal_log(tmp_path / "emulator" / TRUTH_LOG)  # what the controller never saw
     assert truth["c_true"][1].shape[1] == 320 and len(truth["tip"][0]) > 100
 
-    times: dict[str, list[int]] = {}
-    command_stamps = []
+    times: dict[str, list[int]] = {}  # arrival, the logger's wall clock [us]
+    stamps: dict[str, list[int]] = {}  # the sender's own clock in the message [us]
     for name in (ALL_CHANNELS_LOG, CAMERA_LOG):  # lcm-logger's, and the thinned frames
         log = lcm_python.EventLog(str(tmp_path / "controller" / name), "r")
         for event in iter(log.read_next_event, None):
             times.setdefault(event.channel, []).append(event.timestamp)
-            if event.channel == "ARM8_COMMAND":
-                command_stamps.append(lcmt_iiwa_command.decode(event.data).utime)
+            if event.channel in SENDER_STAMP:
+                stamps.setdefault(event.channel, []).append(SENDER_STAMP[event.channel](event.data))
         log.close()
     assert {"ARM8_STATUS", "ARM8_COMMAND", "FORCE_SENSOR", "CAMERA", "DRILL_STATUS"} <= set(times)
     # One frame in 30 of 30 Hz: one a second of the controller's wall clock (6 s on a
     # quiet host, longer on a loaded one).
     assert 0.6 * controller["wall_time_s"] - 1 <= len(times["CAMERA"]) <= (
         controller["wall_time_s"] + 2)
-    # Rates across the process boundary: nothing lost.
+    # Nothing lost across the process boundary: every message the sender stamped between
+    # its first and last logged one arrived. Counted on the sender's clock, because on a
+    # loaded host a process's clock runs slower than the wall (DRILL_STATUS came at 7.7 Hz
+    # of wall time in one CI run with the controller at 0.77x real time: late, not lost).
     for channel, rate in (("ARM8_STATUS", 200), ("FORCE_SENSOR", 128), ("ARM8_COMMAND", 200),
                           ("DRILL_STATUS", 10)):
-        span = (times[channel][-1] - times[channel][0]) * 1e-6
-        assert len(times[channel]) / span == pytest.approx(rate, rel=0.15), channel
+        sent = np.asarray(stamps[channel])
+        assert np.all(np.diff(sent) > 0), channel  # in order, none twice
+        expected = round((sent[-1] - sent[0]) * 1e-6 * rate) + 1
+        assert len(sent) >= 0.98 * expected, (channel, len(sent), expected)
+        assert len(sent) <= expected + 1, (channel, len(sent), expected)
     # Every command is newer than the one before, one command period apart.
+    command_stamps = stamps["ARM8_COMMAND"]
     assert np.all(np.diff(command_stamps) > 0)
     assert np.median(np.diff(command_stamps)) == pytest.approx(5000, abs=1)
