@@ -40,6 +40,8 @@ def _make_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--meshcat", action="store_true",
                           help="show the trial in Drake's Meshcat on localhost (real time)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--report", action="store_true",
+                          help="also write DIR/report/ (PNGs and index.html) from the log")
 
     inspect = commands.add_parser("inspect", help="draw the diagram with Graphviz")
     _add_scenario_arguments(inspect)
@@ -79,6 +81,11 @@ def _make_parser() -> argparse.ArgumentParser:
                         help="the emulator's truth.lcm, to hold both runs' estimates against")
     replay.add_argument("--out", metavar="DIR", default="runs/replay",
                         help="output folder for the replay's logs and summary.json")
+
+    report = commands.add_parser(
+        "report", help="draw a simulated run's log as PNGs and an HTML page (RUN_DIR/report/)")
+    report.add_argument("run", metavar="RUN_DIR",
+                        help="a run's folder (signals.lcm and summary.json: simulate, sweep)")
 
     jog = commands.add_parser(
         "jog", help="jog the drill tip from the keyboard in tool-frame steps (over LCM)")
@@ -297,6 +304,24 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"craniodrill: Meshcat at {meshcat.web_url()}", file=sys.stderr)
     summary = run_trial(scenario, out_dir=Path(args.out), meshcat=meshcat)
     print(json.dumps(summary, indent=2))
+    if args.report:
+        if not scenario.simulation.log_lcm:
+            print("craniodrill: --report needs the signal log (simulation.log_lcm: true)",
+                  file=sys.stderr)
+            return 1
+        return _report(argparse.Namespace(run=args.out))
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from craniodrill.diagrams.report import ReportError, write_trial_report
+
+    try:
+        paths = write_trial_report(Path(args.run))
+    except ReportError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return 1
+    print(f"craniodrill: report at {paths[-1]}", file=sys.stderr)
     return 0
 
 
@@ -742,6 +767,7 @@ _COMMANDS = {
     "hardware": _hardware,
     "sim-driver": _sim_driver,
     "replay": _replay,
+    "report": _report,
     "jog": _jog,
     "benchmark": _benchmark,
     "sweep": _sweep,
