@@ -29,6 +29,7 @@ from craniodrill.diagrams.station import home_posture, make_station
 from craniodrill.diagrams.workcell import make_arm_plant, solve_tool_posture
 from craniodrill.diagrams.world import World, add_world, make_specimen_model
 from craniodrill.hardware.lcm_log import LcmLogWriter
+from craniodrill.systems.meshcat_overlay import MeshcatOverlay
 from craniodrill.systems.signal_logger import PoseToVector, SignalLogger
 from craniodrill.systems.specimen import SpecimenModel, initial_gap, start_height
 from craniodrill.systems.supervisor import DONE, REASONS
@@ -105,10 +106,32 @@ def build_trial(
         sources = tap(builder, sources)
     controller = add_controller(builder, scenario, sources, start, replace)
     builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
+    if meshcat is not None:
+        add_meshcat_overlay(builder, scenario, meshcat, controller, world, model)
     log = add_signal_logs(builder, scenario, station, controller, log_path, world)
     diagram = builder.Build()
     diagram.set_name("craniodrill")
     return TrialDiagram(diagram, station, controller, world, start, log)
+
+
+def add_meshcat_overlay(builder, scenario, meshcat, controller, world=None, model=None):
+    """The controller's groove, spline and plane in Meshcat (``meshcat_overlay``), with
+    the ground truth and the specimen's surface where there is a ``world``."""
+    planner = scenario.planner
+    overlay = builder.AddNamedSystem("meshcat_overlay", MeshcatOverlay(
+        meshcat, planner.n, planner.center, planner.diameter, scenario.specimen.burr_radius,
+        show_truth=world is not None,
+        surface_height=model.surface_height if model is not None else None))
+    builder.Connect(controller["fusion"].GetOutputPort("c"), overlay.GetInputPort("c"))
+    builder.Connect(controller["z_planner"].GetOutputPort("z_points"),
+                    overlay.GetInputPort("z_points"))
+    builder.Connect(controller["plane_fit"].GetOutputPort("plane"), overlay.GetInputPort("plane"))
+    builder.Connect(controller["spline"].GetOutputPort("tip_trajectory"),
+                    overlay.GetInputPort("tip_trajectory"))
+    if world is not None:
+        builder.Connect(world.specimen.GetOutputPort("completion_true"),
+                        overlay.GetInputPort("completion_true"))
+    return overlay
 
 
 def add_signal_logs(builder, scenario, station, controller, log_path, world=None,
