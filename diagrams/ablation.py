@@ -52,19 +52,20 @@ NOTE = "simulated: measures the software against its own specimen model"
 
 
 def run_trials(tasks: Sequence[tuple[str, int, Sequence[str], str | None]], workers: int = 2,
-               executor: str | None = None) -> list[dict]:
+               executor: str | None = None, in_process: bool = True) -> list[dict]:
     """``run_one(kind, seed, overrides, out_dir)`` for each task, in order: on the dask
     cluster at ``executor``, else in a pool of ``workers`` processes (in this process
-    when ``workers`` <= 1)."""
+    when ``workers`` <= 1 and ``in_process``: the benchmark's 1-worker peer uses a pool
+    of one, so that both pay the same process start-up)."""
     if executor is not None:
         from distributed import Client
 
         with Client(executor) as client:
             futures = [client.submit(run_one, *task, pure=False) for task in tasks]
             return client.gather(futures)
-    if workers <= 1:
+    if workers <= 1 and in_process:
         return [run_one(*task) for task in tasks]
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers,
+    with concurrent.futures.ProcessPoolExecutor(max_workers=max(1, workers),
                                                 max_tasks_per_child=1) as pool:
         return [future.result() for future in [pool.submit(run_one, *task) for task in tasks]]
 

@@ -32,6 +32,15 @@ Figures (keys of ``benchmark.json``):
   ``craniodrill.hardware.timing``). Both processes share this machine's cores. Measured
   with the default ``hardware.command_stream: process`` and again
   (``hw_diagram_stream_*``) with ``diagram``.
+- ``parallel_*``: the sweep executor's speed-up: the same ``PARALLEL_TRIALS`` seeded
+  oracle egg trials of ``PARALLEL_TRIAL_S`` simulated seconds through
+  ``ablation.run_trials``' process pool of 1 worker, then of 2
+  (``parallel_speedup_2_workers`` = wall time with 1 / with 2; ``parallel_same_results``:
+  both gave the same outcomes and completions).
+- ``figures``: every figure the issues set a number for, one row each (``figure``,
+  ``value``, ``target``, ``met``, ``issue``, ``source``: this run, or the shipped model
+  card the value was read from, with the command that made it); also written as the
+  markdown table ``benchmark.md`` (``figures_table``), which the README shows.
 - ``machine``: what it ran on.
 """
 
@@ -41,6 +50,7 @@ import json
 import os
 import platform
 import tempfile
+import time
 from pathlib import Path
 
 from craniodrill.diagrams.scenario import Scenario
@@ -226,6 +236,113 @@ def benchmark_hardware(scenario: Scenario) -> dict:
     return results
 
 
+PARALLEL_TRIALS = 4  # trials of the executor speed-up figure
+PARALLEL_TRIAL_S = 60.0  # simulated seconds each (the drill reaches the shell by then)
+
+
+def benchmark_parallel(scenario: Scenario) -> dict:
+    """The process pool's speed-up from 1 to 2 workers on the same seeded trials."""
+    from craniodrill.diagrams.ablation import run_trials
+
+    tasks = [(scenario.specimen.kind, seed,
+              ["perception.mode=oracle", f"simulation.max_time_s={PARALLEL_TRIAL_S}"], None)
+             for seed in range(PARALLEL_TRIALS)]
+    walls, answers = {}, {}
+    for workers in (1, 2):
+        start = time.perf_counter()
+        results = run_trials(tasks, workers, in_process=False)
+        walls[workers] = time.perf_counter() - start
+        answers[workers] = [(r["outcome"], r.get("completion_mean"),
+                             r.get("max_membrane_depth_um")) for r in results]
+    return {
+        "parallel_speedup_2_workers": walls[1] / walls[2],
+        "parallel_wall_s_1_worker": walls[1],
+        "parallel_wall_s_2_workers": walls[2],
+        "parallel_same_results": answers[1] == answers[2],
+        "parallel_setup": (f"{PARALLEL_TRIALS} oracle {scenario.specimen.kind} trials "
+                           f"(seeds 0-{PARALLEL_TRIALS - 1}), {PARALLEL_TRIAL_S:.0f} simulated "
+                           "s each, ablation.run_trials' process pool of 1 then 2 workers"),
+    }
+
+
+BENCHMARK = "craniodrill benchmark"
+# figure key, target (text), test of the value, issue
+TARGETS: tuple[tuple[str, str, object, int], ...] = (
+    ("realtime_factor_oracle_trial", ">= 10", lambda v: v >= 10, 3),
+    ("ik_solve_ms_median_n1", "<= 0.2", lambda v: v <= 0.2, 3),
+    ("ik_solve_ms_median_n5", "<= 1 (default horizon N = 5)", lambda v: v <= 1.0, 3),
+    ("oracle_trial_tip_tracking_rms_um", "<= 5", lambda v: v <= 5.0, 3),
+    ("oracle_trial_max_axis_angle_deg", "<= 1 (theta_max)", lambda v: v <= 1.0, 3),
+    ("oracle_trial_joints_within_limits", "true", lambda v: v is True, 3),
+    ("image_net_fps", ">= 100", lambda v: v >= 100, 4),
+    ("realtime_factor_full_trial", ">= 5 (10 the goal)", lambda v: v >= 5, 5),
+    ("lstm_ms_median", "<= 2", lambda v: v <= 2.0, 5),
+    ("hw_command_period_jitter_ms_p99", "<= 2", lambda v: v <= 2.0, 6),
+    ("hw_camera_to_command_latency_ms_p95", "<= 40", lambda v: v <= 40.0, 6),
+    ("parallel_speedup_2_workers", ">= 1.8", lambda v: v >= 1.8, 7),
+)
+
+
+def _model_card_figures(models_dir: Path) -> list[dict]:
+    """The shipped networks' figures, read from their model cards."""
+    rows = []
+    for kind, bar in (("egg", 70.0), ("mouse", 70.0)):
+        path = models_dir / f"force_lstm_{kind}.json"
+        if path.is_file():
+            card = json.loads(path.read_text())
+            value = card.get("force_eval", {}).get("acc_at_0")
+            if value is not None:
+                rows.append({"figure": f"force_lstm_{kind}_test_acc0_percent", "value": value,
+                             "target": f">= {bar:.0f}", "met": value >= bar, "issue": 5,
+                             "source": f"{path.name}: " + " && ".join(card.get("reproduce", []))})
+    for kind, mape in (("egg", 15.0), ("mouse", 24.0)):
+        path = models_dir / f"image_net_{kind}.json"
+        if path.is_file():
+            card = json.loads(path.read_text())
+            metrics = card.get("val_metrics", {})
+            source = f"{path.name} (val split): " + " && ".join(card.get("reproduce", []))
+            if metrics.get("map") is not None:
+                rows.append({"figure": f"image_net_{kind}_val_map", "value": metrics["map"],
+                             "target": ">= 78 (on the test set)", "met": metrics["map"] >= 78,
+                             "issue": 4, "source": source})
+            original = metrics.get("mape", {}).get("original")
+            if original is not None:
+                rows.append({"figure": f"image_net_{kind}_val_mape_percent", "value": original,
+                             "target": f"<= {mape:.0f} (on the test set)",
+                             "met": original <= mape, "issue": 4, "source": source})
+    return rows
+
+
+def gather_figures(results: dict, models_dir: Path | None = None) -> list[dict]:
+    """One row per figure with a target: those this run measured (a figure it did not
+    measure, ``--only``, is left out) and the model cards'."""
+    rows = []
+    for key, target, test, issue in TARGETS:
+        value = results.get(key)
+        if value is None:
+            continue
+        rows.append({"figure": key, "value": value, "target": target, "met": bool(test(value)),
+                     "issue": issue, "source": f"{BENCHMARK} (this run)"})
+    if models_dir is None:
+        from craniodrill.models import MODELS_DIR
+
+        models_dir = MODELS_DIR
+    return rows + _model_card_figures(Path(models_dir))
+
+
+def figures_table(figures: list[dict], machine_info: dict) -> str:
+    """The figures as a markdown table, with the machine."""
+    def shown(value) -> str:
+        return f"{value:.3g}" if isinstance(value, float) else str(value).lower()
+
+    lines = ["| figure | value | target | met | issue | made by |", "|---|---|---|---|---|---|"]
+    lines += [f"| `{row['figure']}` | {shown(row['value'])} | {row['target']} | "
+              f"{'yes' if row['met'] else '**no**'} | {row['issue']} | {row['source']} |"
+              for row in figures]
+    machine_line = ", ".join(f"{key} {value}" for key, value in machine_info.items())
+    return "\n".join(lines) + f"\n\nMachine: {machine_line}.\n"
+
+
 def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) -> dict:
     from craniodrill.diagrams.ik_benchmark import benchmark_ik
 
@@ -240,6 +357,10 @@ def run_benchmark(scenario: Scenario, out_dir: Path, only: str | None = None) ->
         results.update(benchmark_ik())
     if only in (None, "hardware"):
         results.update(benchmark_hardware(scenario))
+    if only in (None, "parallel"):
+        results.update(benchmark_parallel(scenario))
+    results["figures"] = gather_figures(results)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "benchmark.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out_dir / "benchmark.md").write_text(figures_table(results["figures"], results["machine"]))
     return results

@@ -102,7 +102,8 @@ def _make_parser() -> argparse.ArgumentParser:
     _add_scenario_arguments(benchmark)
     benchmark.add_argument("--out", metavar="DIR", default="runs/benchmark",
                            help="output folder (default runs/benchmark)")
-    benchmark.add_argument("--only", choices=("trial", "image", "full", "ik", "hardware"),
+    benchmark.add_argument("--only", choices=("trial", "image", "full", "ik", "hardware",
+                                              "parallel"),
                            help="run one group only")
 
     sweep = commands.add_parser(
