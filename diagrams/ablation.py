@@ -97,22 +97,57 @@ def time_p_value(times: Sequence[float], baseline: Sequence[float]) -> float | N
     return float(stats.ttest_ind(times, baseline, equal_var=False).pvalue)
 
 
+RUN_FILE = "run.json"  # what an ablation folder was started with (checked on --resume)
+
+
+def _trial_summary(setting_dir: Path, kind: str, seed: int) -> Path:
+    return setting_dir / f"{kind}_{seed:03d}" / "summary.json"  # sweep.run_one's folder
+
+
+def _check_resume(out_dir: Path, started_with: dict) -> None:
+    path = out_dir / RUN_FILE
+    if path.is_file():
+        before = json.loads(path.read_text())
+        changed = [key for key in ("kind", "overrides") if before.get(key) != started_with[key]]
+        if changed:
+            raise ValueError(f"{path}: --resume with other {', '.join(changed)} than the run "
+                             f"there ({before}); use another --out")
+
+
 def run_ablation(kind: str, trials: int, out_dir: Path, settings: Sequence[str] | None = None,
                  workers: int = 2, executor: str | None = None, first_seed: int = 0,
-                 overrides: Sequence[str] = ()) -> dict:
-    """Runs every setting over seeds ``first_seed`` … and writes the report files."""
+                 overrides: Sequence[str] = (), resume: bool = False) -> dict:
+    """Runs every setting over seeds ``first_seed`` … and writes the report files.
+
+    Trials go seed by seed, every setting of a seed before the next seed, so an
+    interrupted run has the same seeds in each setting. ``resume``: a trial whose folder
+    already holds a ``summary.json`` is read instead of run (an interrupted run, or one
+    with fewer trials, extended); the folder's ``run.json`` must name the same kind and
+    overrides."""
     settings = tuple(settings or DEFAULT_SETTINGS[kind])
     unknown = [name for name in settings if name not in SETTINGS]
     if unknown:
         raise ValueError(f"--settings: unknown {unknown}; the settings are {list(SETTINGS)}")
+    started_with = {"kind": kind, "overrides": list(overrides)}
+    if resume:
+        _check_resume(out_dir, started_with)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / RUN_FILE).write_text(json.dumps(started_with, indent=2) + "\n")
     seeds = range(first_seed, first_seed + trials)
     # One torch thread a trial wherever trials run side by side (the caller's win).
     threads = ["perception.image_threads=1"] if executor or workers > 1 else []
+    order = [(name, seed) for seed in seeds for name in settings]
+    results: dict[tuple[str, int], dict] = {}
+    if resume:
+        for name, seed in order:
+            path = _trial_summary(out_dir / name, kind, seed)
+            if path.is_file():
+                results[(name, seed)] = json.loads(path.read_text())
+    pending = [key for key in order if key not in results]
     tasks = [(kind, seed, [*threads, *SETTINGS[name], *overrides], str(out_dir / name))
-             for name in settings for seed in seeds]
-    results = run_trials(tasks, workers, executor)
-    rows = {name: setting_row(results[k * trials:(k + 1) * trials])
-            for k, name in enumerate(settings)}
+             for name, seed in pending]
+    results.update(zip(pending, run_trials(tasks, workers, executor), strict=True))
+    rows = {name: setting_row([results[(name, seed)] for seed in seeds]) for name in settings}
     baseline = rows.get(BASELINE)
     for row in rows.values():
         row["time_p_value_vs_baseline"] = (
@@ -120,8 +155,8 @@ def run_ablation(kind: str, trials: int, out_dir: Path, settings: Sequence[str] 
     report = {"kind": kind, "trials": trials, "first_seed": first_seed,
               "baseline": BASELINE if baseline else None, "overrides": list(overrides),
               "executor": executor or f"process pool ({workers} workers)",
+              "resumed_trials": len(order) - len(pending),
               "settings": rows, "note": NOTE}
-    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "ablation.json").write_text(json.dumps(report, indent=2) + "\n")
     write_tables(report, out_dir)
     plot_ablation(report, out_dir / "ablation.png")

@@ -127,6 +127,9 @@ def _make_parser() -> argparse.ArgumentParser:
                           help="image_only image_force image_plane full (default: all four "
                           "for eggs, full for mice)")
     ablation.add_argument("--workers", type=int, default=2, help="local trial processes")
+    ablation.add_argument("--resume", action="store_true",
+                          help="read the trials already in --out (summary.json) instead of "
+                          "running them again: an interrupted run, or more --trials")
     ablation.add_argument("--executor", metavar="ADDR", default=None,
                           help="a dask.distributed scheduler, e.g. tcp://host:8786 (default: "
                           "the local process pool)")
@@ -425,8 +428,13 @@ def _ablation(args: argparse.Namespace) -> int:
         print(f"craniodrill: --settings: unknown {unknown}; the settings are "
               f"{list(SETTINGS)}", file=sys.stderr)
         return EXIT_USAGE
-    report = run_ablation(args.kind, args.trials, Path(args.out), args.settings, args.workers,
-                          args.executor, args.first_seed, args.overrides)
+    try:
+        report = run_ablation(args.kind, args.trials, Path(args.out), args.settings,
+                              args.workers, args.executor, args.first_seed, args.overrides,
+                              resume=args.resume)
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return 1
     print(json.dumps({name: {key: row[key] for key in (
         "n", "success_rate", "under_drill_rate", "over_drill_model_rate",
         "over_drill_intervened_rate", "mean_time_min", "time_p_value_vs_baseline")}

@@ -99,3 +99,22 @@ def test_the_process_pool_and_a_dask_cluster_give_the_same_results(tmp_path):
     assert pooled[0]["seed"] == 0 and pooled[1]["seed"] == 3
     assert pooled[0]["tilt_deg"] != pooled[1]["tilt_deg"]  # two different specimens
     assert np.isfinite(pooled[0]["completion_mean"])
+
+
+def test_resume_reads_the_trials_there_and_runs_only_the_new_ones(tmp_path, capsys):
+    short = [item for override in SHORT for item in ("--set", override)]
+    first = ["ablation", "--settings", "image_only", "full", "--workers", "1", *short,
+             "--out", str(tmp_path)]
+    assert main([*first, "--trials", "1"]) == 0
+    done = tmp_path / "full" / "egg_000" / "summary.json"
+    before = done.read_text()
+    done.write_text(before.replace('"seed": 0', '"seed": 0, "kept": true'))  # marks the file
+    assert main([*first, "--trials", "2", "--resume"]) == 0
+    report = json.loads((tmp_path / "ablation.json").read_text())
+    assert report["resumed_trials"] == 2  # seed 0 of both settings
+    assert report["settings"]["full"]["seeds"] == [0, 1]
+    assert '"kept": true' in done.read_text()  # read, not run again
+    assert (tmp_path / "image_only" / "egg_001" / "summary.json").is_file()
+    capsys.readouterr()
+    assert main([*first, "--trials", "2", "--resume", "--set", "planner.plane_fit=false"]) == 1
+    assert "run.json: --resume with other overrides" in capsys.readouterr().err
