@@ -18,8 +18,9 @@ baseline's (None where either has fewer than two successes). Mice run ``full`` o
 unless ``settings`` says otherwise, as in the paper.
 
 Executors (``run_trials``): a local process pool (a fresh process a trial, one torch
-thread each), or a dask.distributed cluster at ``executor`` (``tcp://host:port``; the
-workers need this package installed), where each trial is one task. A trial is a pure
+thread and one BLAS thread each), or a dask.distributed cluster at ``executor``
+(``tcp://host:port``; the workers need this package installed), where each trial is one
+task. A trial is a pure
 function of its seed and overrides, so both give the same results.
 
 Outputs in ``out_dir``: ``ablation.json``, ``ablation.md`` and ``ablation.csv`` (one row a
@@ -32,8 +33,10 @@ against its own specimen model, not real eggs or mice.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import csv
 import json
+import os
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -65,9 +68,27 @@ def run_trials(tasks: Sequence[tuple[str, int, Sequence[str], str | None]], work
             return client.gather(futures)
     if workers <= 1 and in_process:
         return [run_one(*task) for task in tasks]
-    with concurrent.futures.ProcessPoolExecutor(max_workers=max(1, workers),
-                                                max_tasks_per_child=1) as pool:
+    with _one_blas_thread(), concurrent.futures.ProcessPoolExecutor(
+            max_workers=max(1, workers), max_tasks_per_child=1) as pool:
         return [future.result() for future in [pool.submit(run_one, *task) for task in tasks]]
+
+
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """One BLAS thread in each pool worker (the pool's unit is a core: W workers with
+    numpy's default of a thread a core would oversubscribe the machine W times), unless
+    the caller set these variables. The workers are spawned processes (the pool's
+    ``max_tasks_per_child`` needs spawn), so they read the environment at start."""
+    unset = [name for name in BLAS_THREAD_VARIABLES if name not in os.environ]
+    os.environ.update({name: "1" for name in unset})
+    try:
+        yield
+    finally:
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 def setting_row(results: Sequence[dict]) -> dict:

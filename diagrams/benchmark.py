@@ -237,7 +237,7 @@ def benchmark_hardware(scenario: Scenario) -> dict:
 
 
 PARALLEL_TRIALS = 4  # trials of the executor speed-up figure
-PARALLEL_TRIAL_S = 60.0  # simulated seconds each (the drill reaches the shell by then)
+PARALLEL_TRIAL_S = 120.0  # simulated seconds each (a third of them cutting the shell)
 
 
 def benchmark_parallel(scenario: Scenario) -> dict:

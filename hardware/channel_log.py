@@ -31,6 +31,19 @@ CAMERA_LOG = "camera.lcm"
 SCENARIO_FILE = "scenario.yaml"  # the scenario a hardware run ran (for `replay`)
 
 
+def _interrupt_when_parent_dies() -> None:
+    """In the logger's process before exec: SIGINT (lcm-logger's clean stop, log flushed)
+    when the controller dies however it dies, so that no logger outlives its run (one did
+    once, writing on into a deleted folder). Linux's PR_SET_PDEATHSIG, which fires when
+    the thread that started the logger ends: runs build their log on the main thread.
+    Elsewhere nothing."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGINT))
+
+
 def lcm_logger_executable() -> str | None:
     """``lcm-logger`` next to this Python (the venv's) or on PATH."""
     beside = Path(sys.executable).with_name("lcm-logger")
@@ -61,7 +74,7 @@ class ChannelLog:
             self._logger = subprocess.Popen(
                 [executable, "--quiet", "--force", "--flush-interval=100",
                  f"--lcm-url={url}", f"--channel={pattern}", str(self.path)],
-                stdin=subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL, preexec_fn=_interrupt_when_parent_dies,
             )
             if camera_every > 1:
                 self.camera_path = out_dir / CAMERA_LOG

@@ -118,3 +118,19 @@ def test_resume_reads_the_trials_there_and_runs_only_the_new_ones(tmp_path, caps
     capsys.readouterr()
     assert main([*first, "--trials", "2", "--resume", "--set", "planner.plane_fit=false"]) == 1
     assert "run.json: --resume with other overrides" in capsys.readouterr().err
+
+
+def test_pool_workers_run_one_blas_thread_unless_the_caller_chose(monkeypatch):
+    import concurrent.futures
+    import os
+
+    from craniodrill.diagrams.ablation import _one_blas_thread
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    with _one_blas_thread(), concurrent.futures.ProcessPoolExecutor(
+            1, max_tasks_per_child=1) as pool:
+        seen = [pool.submit(os.getenv, name).result()
+                for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")]
+    assert seen == ["1", "3"]  # a spawned worker's environment
+    assert "OPENBLAS_NUM_THREADS" not in os.environ  # and the caller's is as it was

@@ -4,6 +4,9 @@ machine's real interfaces are never used."""
 
 from __future__ import annotations
 
+import shlex
+from pathlib import Path
+
 import lcm as lcm_python
 import numpy as np
 import pytest
@@ -78,3 +81,33 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     command_stamps = stamps["ARM8_COMMAND"]
     assert np.all(np.diff(command_stamps) > 0)
     assert np.median(np.diff(command_stamps)) == pytest.approx(5000, abs=1)
+
+
+@pytest.mark.skipif(not namespace_available(),
+                    reason="cannot make a network namespace here (`unshare -rn` failed)")
+def test_the_logger_stops_when_its_controller_dies_without_closing(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    script = f"""
+import os, sys
+from pydrake.lcm import DrakeLcm
+from craniodrill.hardware.channel_log import ChannelLog
+log = ChannelLog(DrakeLcm("udpm://239.255.76.67:7667?ttl=0"), {str(tmp_path)!r}, ("X",),
+                 "CAMERA", 30)
+print(log._logger.pid, flush=True)
+import time; time.sleep(1.0)  # the logger is up and has its file open
+os._exit(0)  # dies without close(), as a killed controller would
+"""
+    run = subprocess.run(["unshare", "-rn", "bash", "-c",
+                          f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
+                          f"{sys.executable} -c {shlex.quote(script)}"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    pid = int(run.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{pid}").exists(), "lcm-logger outlived its controller"
+    assert (tmp_path / ALL_CHANNELS_LOG).is_file()
