@@ -72,3 +72,37 @@ def run_controller_and_emulator(out_dir: Path, controller_seconds: float,
         return json.loads(path.read_text()) if path.is_file() else None
 
     return LoopbackRun(result.returncode, summary("controller"), summary("emulator"), out_dir)
+
+
+def run_stepped_pair(scenario, duration_s: float, lcm=None, out_dir: Path | None = None,
+                     truth_log: Path | None = None, dry_run: bool = False,
+                     step_s: float = 0.005, until_done: bool = False):
+    """Controller and emulator stepped together in this process over ``lcm`` (a new
+    ``memq://`` one by default) for ``duration_s`` of controller time, a command period
+    ``step_s`` at a time: the emulator first, then the controller, whose LCM pump steps
+    the emulator too while it waits. No real time, so the run is exactly repeatable;
+    with ``out_dir`` (the controller's logs) and ``truth_log`` (the emulator's ground
+    truth) it is a recorded run in the lab's format, which ``craniodrill replay`` reads.
+    ``until_done``: stop early once the emulator has ended the trial (DRILL_STATUS
+    ``done``). Returns the closed ``(EmulatorRun, HardwareRun)``."""
+    from pydrake.lcm import DrakeLcm
+
+    from craniodrill.diagrams.hardware_trial import HardwareRun
+    from craniodrill.hardware.emulator import EmulatorRun
+
+    lcm = lcm if lcm is not None else DrakeLcm("memq://")
+    emulator = EmulatorRun(scenario, lcm, truth_log=truth_log)
+    run = HardwareRun(scenario, lcm, dry_run=dry_run, out_dir=out_dir,
+                      pump=lambda: emulator.step_to(emulator.root.get_time() + step_s))
+    offset = emulator.root.get_time()
+    try:
+        for k in range(1, int(round(duration_s / step_s)) + 1):
+            if until_done and emulator.finished:
+                break
+            emulator.step_to(offset + k * step_s)
+            run.step_to(k * step_s)
+    finally:
+        run.close()
+        if emulator.emulator.truth_log is not None:
+            emulator.emulator.truth_log.close()
+    return emulator, run

@@ -29,6 +29,7 @@ from craniodrill.hardware.drill_status import read_status
 from craniodrill.hardware.emulator import EmulatorRun
 from craniodrill.hardware.lcm_camera import encode_image_array
 from craniodrill.hardware.log_reader import read_signal_log
+from craniodrill.hardware.loopback import run_stepped_pair
 from craniodrill.systems.supervisor import DONE, DRILLING, REASONS
 
 STEP = 0.005  # s, both sides advance in these steps (the command period)
@@ -184,15 +185,9 @@ def test_no_fault_while_the_lab_is_healthy():
 
 def _emulated(scenario, duration: float, dry_run: bool = False, out_dir=None):
     lcm = DrakeLcm("memq://")
-    emulator = EmulatorRun(scenario, lcm)
     commands = _subscribe(lcm, "ARM8_COMMAND")
-    run = HardwareRun(scenario, lcm, dry_run=dry_run, out_dir=out_dir,
-                      pump=lambda: emulator.step_to(emulator.root.get_time() + STEP))
-    offset = emulator.root.get_time()
-    for k in range(1, int(round(duration / STEP)) + 1):
-        emulator.step_to(offset + k * STEP)
-        run.step_to(k * STEP)
-    run.close()
+    emulator, run = run_stepped_pair(scenario, duration, lcm, out_dir=out_dir,
+                                     dry_run=dry_run, step_s=STEP)
     return emulator, run, commands
 
 
@@ -291,16 +286,9 @@ def test_a_full_trial_over_lcm_succeeds_by_the_emulators_ground_truth():
         "simulation.progress=false", "perception.mode=image_force",
         "perception.image_completion_gain=1.0", "perception.image_threads=1",
         "hardware.camera_rate_hz=10"])
-    lcm = DrakeLcm("memq://")
-    emulator = EmulatorRun(scenario, lcm)
-    run = HardwareRun(scenario, lcm,
-                      pump=lambda: emulator.step_to(emulator.root.get_time() + STEP))
-    offset = emulator.root.get_time()
-    k = 0
-    while not emulator.finished and k * STEP < scenario.simulation.max_time_s:
-        k += 1
-        emulator.step_to(offset + k * STEP)
-        run.step_to(k * STEP)  # done, it holds; the emulator ends on DRILL_STATUS "done"
+    # Done, the controller holds; the emulator ends the trial on DRILL_STATUS "done".
+    emulator, run = run_stepped_pair(scenario, scenario.simulation.max_time_s, step_s=STEP,
+                                     until_done=True)
     controller, truth = run.summary(), emulator.summary()
     assert controller["outcome"] == "criterion_met", controller
     assert truth["stop_reason"] == "completed" and truth["outcome"] == "success", truth

@@ -7,13 +7,12 @@ import json
 
 import lcm as lcm_python
 import pytest
-from pydrake.lcm import DrakeLcm
 
 from craniodrill.diagrams.cli import main
-from craniodrill.diagrams.hardware_trial import HardwareRun
 from craniodrill.diagrams.scenario import load_scenario
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG
-from craniodrill.hardware.emulator import TRUTH_LOG, EmulatorRun
+from craniodrill.hardware.emulator import TRUTH_LOG
+from craniodrill.hardware.loopback import run_stepped_pair
 from craniodrill.hardware.replay import ReplayError, read_recorded_run, replay_run
 
 STEP = 0.005
@@ -27,16 +26,8 @@ def recorded(tmp_path_factory):
     """A 20 s stepped controller + emulator run over memq, with both logs."""
     root = tmp_path_factory.mktemp("recorded")
     scenario = load_scenario(overrides=OVERRIDES)
-    lcm = DrakeLcm("memq://")
-    emulator = EmulatorRun(scenario, lcm, truth_log=root / TRUTH_LOG)
-    run = HardwareRun(scenario, lcm, out_dir=root / "controller",
-                      pump=lambda: emulator.step_to(emulator.root.get_time() + STEP))
-    offset = emulator.root.get_time()
-    for k in range(1, int(round(DURATION / STEP)) + 1):
-        emulator.step_to(offset + k * STEP)
-        run.step_to(k * STEP)
-    run.close()
-    emulator.emulator.truth_log.close()
+    run_stepped_pair(scenario, DURATION, out_dir=root / "controller",
+                     truth_log=root / TRUTH_LOG, step_s=STEP)
     return root, scenario
 
 
