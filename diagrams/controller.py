@@ -238,6 +238,7 @@ def add_controller(
             reach=planner.plane_fit_reach if planner.plane_fit_reach >= 0 else np.inf,
             max_residual=planner.plane_fit_max_residual,
             fit_heights=planner.plane_fit_heights,
+            touch_level=planner.plane_fit_touch_level,
         ),
     )
     z_planner = block(

@@ -96,6 +96,9 @@ class PlannerConfig:
     # ... and only untouched points this close (along the circle) to a touched one move
     # onto it, rad (a negative value: no limit).
     plane_fit_reach: float = -1.0
+    # A point counts as touched once its completion exceeds this (0: the paper's c != 0;
+    # the image network reads about 0.014 on untouched shell; plane_fit.py rule 1), 1.
+    plane_fit_touch_level: float = 0.05
 
 
 @dc.dataclass

@@ -6,7 +6,15 @@ points that have not met the shell yet cross the empty space at once instead of 
 
 The exact rule implemented here (``plane_offsets``):
 
-1. touched = c_i > 0 (the paper's c_i != 0; completion is never negative).
+1. touched = c_i > ``touch_level`` (the paper's c_i != 0, completion being never
+   negative, is ``touch_level`` 0). The paper's rule assumes an estimate that reads
+   exactly 0 on shell the burr has not touched, as the oracle does. The image network
+   does not: on untouched shell its bar reads a floor of about 0.014 (measured on the
+   egg ablation's logs, 2026-12-13: median 0.014, 99th percentile 0.016-0.07 on points
+   whose truth is 0), so with ``touch_level`` 0 every point counted as touched within a
+   second of the first contact, no point was left to move onto the plane, and plane
+   fitting did nothing at all in the image modes (image + plane fitting gave the same
+   run, bit for bit, as image only). The scenario's default is 0.05.
 2. If fewer than ``min_points`` points are touched, or the touched points span an arc
    (``touched_arc``: 2*pi minus the largest angular gap between consecutive touched
    points) shorter than ``min_arc`` rad, there is no plane and o_z = 0 for every point:
@@ -97,6 +105,7 @@ def plane_offsets(
     sigma_floor: float = 0.0,
     reach: float = np.inf,
     max_residual: float = np.inf,
+    touch_level: float = 0.0,
 ) -> tuple[np.ndarray, Plane | None]:
     """The offsets o_z (n,) m and the plane (or None) by the rule in the module docstring.
     ``xy`` (n, 2) m, ``z`` (n,) m, ``c`` (n,) completion; ``center`` (m) defaults to the
@@ -104,14 +113,14 @@ def plane_offsets(
     touched points (default ``z``: their present heights); ``margin_sigmas`` (k, 1) and
     ``sigma_floor`` (m) set the margin of rule 4 (default 0: onto the plane itself);
     ``max_residual`` (m) is rule 5's bound; ``reach`` (rad) limits rule 6 (default: every
-    untouched point moves).
+    untouched point moves); ``touch_level`` is rule 1's (default 0, the paper's).
     Non-finite c_i count as untouched.
     """
     rule = _OffsetRule(
         _Circle(xy, center), min_points, min_arc, margin_sigmas, sigma_floor, reach,
         max_residual,
     )
-    touched = np.asarray(c, dtype=float) > 0.0  # NaN compares False: untouched
+    touched = np.asarray(c, dtype=float) > touch_level  # NaN compares False: untouched
     heights = None if surface_z is None else np.asarray(surface_z, dtype=float)
     return rule.offsets(np.asarray(z, dtype=float), touched, heights)
 
@@ -349,6 +358,7 @@ class PlaneFit(LeafSystem):
         reach: float = np.inf,
         max_residual: float = 10e-6,
         fit_heights: str = "current",
+        touch_level: float = 0.0,
     ):
         super().__init__()
         self._center = np.asarray(center, dtype=float)
@@ -360,6 +370,7 @@ class PlaneFit(LeafSystem):
         self._sigma_floor = float(sigma_floor)
         self._reach = float(reach)
         self._max_residual = float(max_residual)
+        self._touch_level = float(touch_level)
         if fit_heights not in ("current", "first_touch"):
             raise ValueError(f"plane_fit: fit_heights must be current or first_touch, "
                              f"got {fit_heights!r}")
@@ -378,7 +389,7 @@ class PlaneFit(LeafSystem):
 
     def _record_first_touch(self, context: Context, discrete_state) -> None:
         first = context.get_discrete_state(self._first_touch).value()
-        touched = self._c.Eval(context) > 0.0  # NaN compares False: untouched
+        touched = self._c.Eval(context) > self._touch_level  # NaN compares False
         new = touched & np.isnan(first)
         if np.count_nonzero(new):  # a C call; ndarray.any goes through a Python wrapper
             first = first.copy()
@@ -391,7 +402,7 @@ class PlaneFit(LeafSystem):
         seen = ~np.isnan(first)
         # Touched: seen touched at an update (sticky), or touched right now (its first
         # touch is recorded at the next update; until then its present height stands in).
-        touched = seen | (self._c.Eval(context) > 0.0)  # NaN compares False: untouched
+        touched = seen | (self._c.Eval(context) > self._touch_level)  # NaN: untouched
         surface_z = np.where(seen, first, z) if self._first_touch_fit else None
         return self._rule.offsets(z, touched, surface_z)
 

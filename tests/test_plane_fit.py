@@ -307,3 +307,32 @@ def test_angular_distance_and_reach_by_hand():
                                reach=10 * step + 1e-9)
     moved = np.flatnonzero(offsets < 0)
     np.testing.assert_array_equal(moved, [*range(100, 110), *range(310, 320)])
+
+
+def test_an_estimate_floor_below_the_touch_level_leaves_points_untouched():
+    # The image network reads ~0.014 on shell it has not seen cut: with the paper's
+    # c != 0 every point is touched and none moves; above a touch level of 0.05 the
+    # floor is untouched shell again, and those points move onto the plane.
+    z = _on_plane(XY) + 1e-3
+    c = np.full(N, 0.014)
+    c[:100] = 0.3
+    z[:100] = _on_plane(XY[:100])
+    paper, _ = plane_offsets(XY, z, c, min_points=8, min_arc=1.0)
+    assert np.all(paper == 0.0)  # everything "touched": nothing to move
+    offsets, plane = plane_offsets(XY, z, c, min_points=8, min_arc=1.0, touch_level=0.05)
+    np.testing.assert_allclose(plane, [ALPHA, BETA, GAMMA], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(offsets[100:], -1e-3, atol=1e-12)
+    assert np.all(offsets[:100] == 0.0)
+    # The block applies the same level, in its sticky first-touch record too.
+    builder = DiagramBuilder()
+    fit = builder.AddSystem(PlaneFit(CENTER, DIAMETER, N, 8, 1.0, margin_sigmas=0.0,
+                                     touch_level=0.05))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = fit.GetMyContextFromRoot(simulator.get_mutable_context())
+    fit.GetInputPort("c").FixValue(context, c)
+    fit.GetInputPort("z_points").FixValue(context, z)
+    simulator.AdvanceTo(0.1)
+    np.testing.assert_allclose(fit.GetOutputPort("o_z").Eval(context)[100:], -1e-3,
+                               atol=1e-12)
+    assert np.isnan(context.get_discrete_state(0).value()[100:]).all()  # never touched
