@@ -95,6 +95,11 @@ def setting_row(results: Sequence[dict]) -> dict:
     """One setting's figures from its trials' summaries (``ablation.json``'s keys)."""
     n = len(results)
     times = [r["drilling_time_s"] / 60.0 for r in results if r["success"]]
+    # Every trial that stopped itself (the criterion or a protective stop): with few
+    # successes, the time a setting takes to reach its stop says more than theirs.
+    stopped = [r["drilling_time_s"] / 60.0 for r in results
+               if r.get("stop_reason") not in (None, "none") and r["outcome"] != "timeout"
+               and r.get("drilling_time_s") is not None]
     return {
         "n": n,
         "success_rate": sum(r["success"] for r in results) / n,
@@ -103,6 +108,7 @@ def setting_row(results: Sequence[dict]) -> dict:
         "errors": sum(r["outcome"] == "error" for r in results),
         "mean_time_min": statistics.fmean(times) if times else None,
         "times_min": times,
+        "mean_time_stopped_min": statistics.fmean(stopped) if stopped else None,
         "seeds": [r.get("seed") for r in results],
         "outcomes": [r["outcome"] for r in results],
     }
@@ -188,7 +194,8 @@ COLUMNS = (("setting", "setting"), ("n", "n"), ("success_rate", "success"),
            ("under_drill_rate", "under-drill"), ("over_drill_model_rate", "over-drill (model)"),
            ("over_drill_intervened_rate", "over-drill (intervened)"),
            ("timeout_rate", "timeout"), ("mean_time_min", "mean time of successes (min)"),
-           ("time_p_value_vs_baseline", "p (time vs image_only)"))
+           ("time_p_value_vs_baseline", "p (time vs image_only)"),
+           ("mean_time_stopped_min", "mean time to the stop, all trials (min)"))
 
 
 def _cell(key: str, value) -> str:

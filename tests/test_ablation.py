@@ -36,8 +36,13 @@ def test_a_settings_figures_on_hand_made_trials():
     assert row["over_drill_intervened_rate"] == 0.25 and row["under_drill_rate"] == 0.25
     assert row["over_drill_model_rate"] == 0.0 and row["timeout_rate"] == 0.0
     assert row["mean_time_min"] == pytest.approx(4.5)  # successes only
+    assert row["mean_time_stopped_min"] is None  # these hand-made trials have no stop_reason
     assert row["times_min"] == [4.0, 5.0] and row["seeds"] == [0, 1, 2, 3]
     assert setting_row([_result("timeout", 9.0, 0)])["mean_time_min"] is None
+    stopped = [dict(_result("success", 4.0, 0), stop_reason="completed"),
+               dict(_result("under_drill", 2.0, 1), stop_reason="force_limit"),
+               dict(_result("timeout", 9.0, 2), stop_reason="none")]
+    assert setting_row(stopped)["mean_time_stopped_min"] == pytest.approx(3.0)
 
 
 def test_time_p_value_is_welchs_and_needs_two_successes_a_side():
