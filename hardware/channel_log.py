@@ -36,7 +36,9 @@ def _interrupt_when_parent_dies() -> None:
     when the controller dies however it dies, so that no logger outlives its run (one did
     once, writing on into a deleted folder). Linux's PR_SET_PDEATHSIG, which fires when
     the thread that started the logger ends: runs build their log on the main thread.
-    Elsewhere nothing."""
+    SIGINT back to its default first: a process started in the background of a
+    non-interactive shell inherits it ignored. Elsewhere nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         import ctypes
 
@@ -45,7 +47,18 @@ def _interrupt_when_parent_dies() -> None:
 
 
 def lcm_logger_executable() -> str | None:
-    """``lcm-logger`` next to this Python (the venv's) or on PATH."""
+    """The lcm package's own ``lcm-logger`` binary, else the one on PATH. Not the
+    console script beside this Python: that is a Python wrapper that runs the binary as
+    its child, so a signal to it (our stop, or the parent-death signal) would not reach
+    the logger itself cleanly (the wrapper answers SIGINT by killing it)."""
+    try:
+        import lcm
+
+        binary = Path(lcm.LCM_BIN_DIR) / "lcm-logger"
+        if binary.is_file():
+            return str(binary)
+    except (ImportError, AttributeError):
+        pass
     beside = Path(sys.executable).with_name("lcm-logger")
     return str(beside) if beside.is_file() else shutil.which("lcm-logger")
 
