@@ -123,7 +123,7 @@ def lstm_against_truth(signals: dict) -> dict | None:
             "truth": truth[np.nonzero(valid)[0], ahead[valid]]}
 
 
-def _figures(signals: dict, summary: dict, out: Path) -> None:
+def _figures(signals: dict, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -265,6 +265,6 @@ def write_trial_report(run_dir: str | Path) -> list[Path]:
     signals, summary = _load(run_dir)
     out = run_dir / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    _figures(signals, summary, out)
+    _figures(signals, out)
     (out / "index.html").write_text(_page(summary, run_dir))
     return [out / name for name in (*FIGURES, "index.html")]
