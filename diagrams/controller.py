@@ -242,7 +242,12 @@ def add_controller(
         ),
     )
     z_planner = block(
-        "z_planner", lambda: ZPlanner(planner.n, planner.v_z, planner.rate_hz, start.z_start)
+        "z_planner",
+        lambda: ZPlanner(
+            planner.n, planner.v_z, planner.rate_hz, start.z_start,
+            max_slope=planner.max_neighbour_slope,
+            spacing=np.pi * planner.diameter / planner.n,
+        ),
     )
     spline = block(
         "spline",

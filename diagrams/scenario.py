@@ -99,6 +99,10 @@ class PlannerConfig:
     # A point counts as touched once its completion exceeds this (0: the paper's c != 0;
     # the image network reads about 0.014 on untouched shell; plane_fit.py rule 1), 1.
     plane_fit_touch_level: float = 0.05
+    # No point deeper than a neighbour by more than this slope (height over distance
+    # along the circle; 0: no limit): the tip plunges at the slope times its speed along
+    # the circle (systems/z_planner.py). The specimen's own slopes stay below about 0.2.
+    max_neighbour_slope: float = 0.5
 
 
 @dc.dataclass

@@ -12,6 +12,14 @@ time (s) and o_z,i the plane-fitting offset (m, from ``plane_fit``). The paper's
 Robustness beyond the paper: c is clipped to [0, 1]; a non-finite c_i counts as 1 (the
 point holds still: not knowing is no reason to descend) and a non-finite o_z,i as 0, so a
 NaN from upstream can never reach the arm command.
+
+A neighbour slope limit, also beyond the paper: after each step no point may lie deeper
+than a neighbour by more than ``max_slope`` times their distance along the circle
+(``limit_neighbour_slope``). Where the estimate of one stretch lags its neighbours' the
+damper leaves a step between them (287 um between neighbours 79 um apart in a two-process
+trial), and the spline carries the tip down it at the slope times its speed along the
+circle (7.6 mm/s there): a plunge into the wall ahead. The limit only ever raises the
+deeper point, so it never cuts deeper than the damper asked.
 """
 
 from collections.abc import Sequence
@@ -33,6 +41,24 @@ def damper_step(z: np.ndarray, c: np.ndarray, o_z: np.ndarray, v_z: float, T: fl
     return np.asarray(z, dtype=float) + (1.0 - completion) * v_z * T + offsets
 
 
+def limit_neighbour_slope(z: np.ndarray, max_step: float) -> np.ndarray:
+    """The lowest heights >= ``z`` whose neighbours differ by at most ``max_step``, m.
+
+    ``z`` (n, m) around a closed circle. Point i ends at ``max_j (z_j - max_step d_ij)``
+    with d_ij the steps between i and j along the circle: raising a point for one
+    neighbour never breaks the limit elsewhere. Computed as running maxima of
+    ``z_j + max_step j`` over three turns (each way), so O(n) rather than O(n^2).
+    """
+    z = np.asarray(z, dtype=float)
+    n = z.size
+    ramp = max_step * np.arange(3 * n)
+    turns = np.tile(z, 3)
+    from_before = np.maximum.accumulate(turns + ramp) - ramp
+    from_after = (np.maximum.accumulate((turns - ramp)[::-1]))[::-1] + ramp
+    # z itself too: adding and removing the ramp may round a point a hair below it.
+    return np.maximum(np.maximum(from_before, from_after)[n : 2 * n], z)
+
+
 class ZPlanner(LeafSystem):
     """The multimodal velocity damper: completion and offsets -> trajectory-point heights.
 
@@ -49,14 +75,25 @@ class ZPlanner(LeafSystem):
     - ``o_z`` (n, m): plane-fitting offsets (zeros when plane fitting is off).
     - ``z_points`` (n, m): heights of the trajectory points in F_R (the discrete state).
 
-    Every 1/rate_hz s a periodic discrete update applies ``damper_step``. The output only
+    Every 1/rate_hz s a periodic discrete update applies ``damper_step``, then (when
+    ``max_slope`` > 0 and ``spacing`` is given) ``limit_neighbour_slope`` with the points
+    ``spacing`` m apart along the circle, dimensionless slope. The output only
     depends on the state, so ``plane_fit`` may compute ``o_z`` from ``z_points`` without
     an algebraic loop.
     """
 
-    def __init__(self, n: int, v_z: float, rate_hz: float, z_initial: float | Sequence[float]):
+    def __init__(
+        self,
+        n: int,
+        v_z: float,
+        rate_hz: float,
+        z_initial: float | Sequence[float],
+        max_slope: float = 0.0,
+        spacing: float = 0.0,
+    ):
         super().__init__()
         self._n = int(n)
+        self._max_step = float(max_slope) * float(spacing)
         self._v_z = float(v_z)
         self._period_s = 1.0 / float(rate_hz)
         self._c = self.DeclareVectorInputPort("c", self._n)
@@ -85,4 +122,6 @@ class ZPlanner(LeafSystem):
         z_new = damper_step(
             z, self._c.Eval(context), self._o_z.Eval(context), self._v_z, self._period_s
         )
+        if self._max_step > 0:
+            z_new = limit_neighbour_slope(z_new, self._max_step)
         discrete_state.set_value(self._z_index, z_new)
