@@ -46,11 +46,13 @@ class PerceptionConfig:
     # drill, besides those the network marks as drill, m.
     image_occlusion_radius: float = 0.5e-3
     # Image mode: time constant of each bar point's low-pass filter of its readings,
-    # before the bar's running maximum (0: none), s.
-    image_bar_time_constant: float = 0.5
+    # before the bar's running maximum (0: none), s. A point is seen unchanged for most
+    # of the 16 s turn, so a long one mostly averages the noise out of the maximum.
+    image_bar_time_constant: float = 3.0
     # Image mode: factor on each calibrated bar reading (capped at 1). Above 1 it trades
-    # an earlier stop for less pressing on points that are through but read below 1.
-    image_completion_gain: float = 1.1
+    # an earlier stop for less pressing on points that are through but read below 1
+    # (egg seeds 0-5 with plane fitting: 1.1 stopped all six early, 1.0 over-drilled one).
+    image_completion_gain: float = 1.05
     # Image modes, evaluation only: blur each frame with a k x k Gaussian before the
     # network (the paper's robustness test, `evaluate perception`; 0: off), px.
     image_test_blur: int = 0
