@@ -32,7 +32,7 @@ import numpy as np
 from pydrake.systems.framework import DiagramBuilder, OutputPort, System
 from pydrake.systems.primitives import ConstantVectorSource
 
-from craniodrill.diagrams.scenario import Scenario, ScenarioError
+from craniodrill.diagrams.scenario import Scenario, ScenarioError, touch_level_for
 from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex, solve_retract_posture
 from craniodrill.diagrams.world import camera_pose
 from craniodrill.models import MODELS_DIR
@@ -238,7 +238,7 @@ def add_controller(
             reach=planner.plane_fit_reach if planner.plane_fit_reach >= 0 else np.inf,
             max_residual=planner.plane_fit_max_residual,
             fit_heights=planner.plane_fit_heights,
-            touch_level=planner.plane_fit_touch_level,
+            touch_level=touch_level_for(scenario),
         ),
     )
     z_planner = block(

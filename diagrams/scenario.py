@@ -98,9 +98,11 @@ class PlannerConfig:
     # ... and only untouched points this close (along the circle) to a touched one move
     # onto it, rad (a negative value: no limit).
     plane_fit_reach: float = -1.0
-    # A point counts as touched once its completion exceeds this (0: the paper's c != 0;
-    # the image network reads about 0.014 on untouched shell; plane_fit.py rule 1), 1.
-    plane_fit_touch_level: float = 0.05
+    # A point counts as touched once its completion exceeds this (plane_fit.py rule 1), 1.
+    # Negative: the estimate's own floor, touch_level_for(mode): 0 (the paper's c != 0)
+    # for the oracle's exact zeros, 0.05 for the image network, which reads about 0.014
+    # on untouched shell.
+    plane_fit_touch_level: float = -1.0
     # No point deeper than a neighbour by more than this slope (height over distance
     # along the circle; 0: no limit): the tip plunges at the slope times its speed along
     # the circle (systems/z_planner.py). The specimen's own slopes stay below about 0.2.
@@ -187,6 +189,19 @@ class Scenario:
     supervisor: SupervisorConfig = dc.field(default_factory=SupervisorConfig)
     lcm: LcmConfig = dc.field(default_factory=LcmConfig)
     hardware: HardwareConfig = dc.field(default_factory=HardwareConfig)
+
+
+# plane_fit_touch_level < 0 resolves to the estimate's floor: the oracle reads exact
+# zeros on untouched shell (0.05 there cost mouse seeds 4 and 5: points the burr had
+# grazed, truth below 0.05, moved onto the plane into uncut bone and the force limit
+# stopped the trial); the image network reads about 0.014 (0 left plane fitting inert).
+TOUCH_LEVEL_BY_MODE: dict[str, float] = {"oracle": 0.0, "image": 0.05, "image_force": 0.05}
+
+
+def touch_level_for(scenario: Scenario) -> float:
+    """``planner.plane_fit_touch_level``, or the mode's default when it is negative."""
+    level = scenario.planner.plane_fit_touch_level
+    return level if level >= 0 else TOUCH_LEVEL_BY_MODE[scenario.perception.mode]
 
 
 # Keys whose values come from a fixed set.

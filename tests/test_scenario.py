@@ -10,6 +10,7 @@ from craniodrill.diagrams.scenario import (
     ScenarioError,
     default_scenario_yaml,
     load_scenario,
+    touch_level_for,
 )
 
 
@@ -100,3 +101,15 @@ def test_mouse_gets_mouse_defaults_unless_set():
     own = load_scenario(overrides=["specimen.kind=mouse", "specimen.curvature_radius_mm=7"])
     assert own.specimen.curvature_radius_mm == 7.0
     assert load_scenario().specimen.thickness_mm == [0.30, 0.38]  # eggs keep theirs
+
+
+def test_plane_fit_touch_level_follows_the_estimate_unless_set():
+    def level(*overrides: str) -> float:
+        return touch_level_for(load_scenario(overrides=list(overrides)))
+
+    # The oracle's exact zeros: the paper's c != 0. The image network's floor: 0.05.
+    assert level("perception.mode=oracle") == 0.0
+    assert level("perception.mode=image") == 0.05
+    assert level("perception.mode=image_force") == 0.05
+    assert level("perception.mode=image", "planner.plane_fit_touch_level=0.1") == 0.1
+    assert level("perception.mode=oracle", "planner.plane_fit_touch_level=0") == 0.0
