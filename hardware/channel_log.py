@@ -47,10 +47,11 @@ def _interrupt_when_parent_dies() -> None:
 
 
 def lcm_logger_executable() -> str | None:
-    """The lcm package's own ``lcm-logger`` binary, else the one on PATH. Not the
-    console script beside this Python: that is a Python wrapper that runs the binary as
-    its child, so a signal to it (our stop, or the parent-death signal) would not reach
-    the logger itself cleanly (the wrapper answers SIGINT by killing it)."""
+    """The lcm package's own ``lcm-logger`` binary; only where that package has none,
+    the one beside this Python or on PATH. The console script beside this Python is a
+    Python wrapper that runs the binary as its child, so a signal to it (our stop, or
+    the parent-death signal) would not reach the logger itself cleanly (the wrapper
+    answers SIGINT by killing it)."""
     try:
         import lcm
 
