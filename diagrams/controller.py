@@ -32,7 +32,12 @@ import numpy as np
 from pydrake.systems.framework import DiagramBuilder, OutputPort, System
 from pydrake.systems.primitives import ConstantVectorSource
 
-from craniodrill.diagrams.scenario import Scenario, ScenarioError, touch_level_for
+from craniodrill.diagrams.scenario import (
+    Scenario,
+    ScenarioError,
+    max_residual_for,
+    touch_level_for,
+)
 from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex, solve_retract_posture
 from craniodrill.diagrams.world import camera_pose
 from craniodrill.models import MODELS_DIR
@@ -236,7 +241,7 @@ def add_controller(
             margin_sigmas=planner.plane_fit_margin_sigmas,
             sigma_floor=planner.plane_fit_sigma_floor,
             reach=planner.plane_fit_reach if planner.plane_fit_reach >= 0 else np.inf,
-            max_residual=planner.plane_fit_max_residual,
+            max_residual=max_residual_for(scenario),
             fit_heights=planner.plane_fit_heights,
             touch_level=touch_level_for(scenario),
         ),

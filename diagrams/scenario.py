@@ -94,7 +94,9 @@ class PlannerConfig:
     # the paper's rule) or first_touch (their heights when first seen touched).
     plane_fit_heights: str = "current"
     # No plane when the touched points scatter about it by more than this (RMS), m ...
-    plane_fit_max_residual: float = 10.0e-6
+    # Negative: max_residual_for(mode): 10 um for the oracle and the image network, 25 um
+    # with the force fused in, whose lift makes the touched points descend unevenly.
+    plane_fit_max_residual: float = -1.0
     # ... and only untouched points this close (along the circle) to a touched one move
     # onto it, rad (a negative value: no limit).
     plane_fit_reach: float = -1.0
@@ -202,6 +204,21 @@ def touch_level_for(scenario: Scenario) -> float:
     """``planner.plane_fit_touch_level``, or the mode's default when it is negative."""
     level = scenario.planner.plane_fit_touch_level
     return level if level >= 0 else TOUCH_LEVEL_BY_MODE[scenario.perception.mode]
+
+
+# plane_fit_max_residual < 0 resolves per mode. 10 um guards tight mouse skulls, whose ring
+# is not planar (plane_fit.py). With the force fused in, the LSTM lifts c for the 80
+# points ahead of the drill (fusion.py), so the touched points stop descending in chunks
+# and scatter 14-18 um RMS about a plane even on an egg (3-4 um with the image alone,
+# egg seed 1, 2026-12-13): at 10 um plane fitting declined all trial and the full system
+# lost the plane's head start. 25 um: full-system eggs 11/20 against 9/20 (README).
+MAX_RESIDUAL_BY_MODE: dict[str, float] = {"oracle": 10e-6, "image": 10e-6, "image_force": 25e-6}
+
+
+def max_residual_for(scenario: Scenario) -> float:
+    """``planner.plane_fit_max_residual`` (m), or the mode's default when it is negative."""
+    bound = scenario.planner.plane_fit_max_residual
+    return bound if bound >= 0 else MAX_RESIDUAL_BY_MODE[scenario.perception.mode]
 
 
 # Keys whose values come from a fixed set.

@@ -10,6 +10,7 @@ from craniodrill.diagrams.scenario import (
     ScenarioError,
     default_scenario_yaml,
     load_scenario,
+    max_residual_for,
     touch_level_for,
 )
 
@@ -113,3 +114,15 @@ def test_plane_fit_touch_level_follows_the_estimate_unless_set():
     assert level("perception.mode=image_force") == 0.05
     assert level("perception.mode=image", "planner.plane_fit_touch_level=0.1") == 0.1
     assert level("perception.mode=oracle", "planner.plane_fit_touch_level=0") == 0.0
+
+
+def test_plane_fit_max_residual_follows_the_estimate_unless_set():
+    def bound(*overrides: str) -> float:
+        return max_residual_for(load_scenario(overrides=list(overrides)))
+
+    # The oracle and the image network: 10 um. The force's uneven lift: 25 um.
+    assert bound("perception.mode=oracle") == 10e-6
+    assert bound("perception.mode=image") == 10e-6
+    assert bound("perception.mode=image_force") == 25e-6
+    assert bound("perception.mode=image_force", "planner.plane_fit_max_residual=1e-5") == 1e-5
+    assert bound("perception.mode=oracle", "planner.plane_fit_max_residual=0") == 0.0
