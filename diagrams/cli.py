@@ -237,6 +237,10 @@ def _make_parser() -> argparse.ArgumentParser:
     _add_force_lstm_arguments(evaluate_force, weights_flag="--weights")
     evaluate_force.add_argument("--split", default="test", choices=("train", "val", "test"))
     evaluate_force.add_argument("--out", metavar="DIR", required=True)
+    evaluate_force.add_argument(
+        "--write-fit", action="store_true",
+        help="store the line fit in the weights even when --data is not the dataset they "
+        "were trained on (by default it is stored only for that dataset)")
 
     evaluate_perception = evaluate_kinds.add_parser(
         "perception", help="the paper's Table II: image only vs image + force, MAPE at each "
@@ -701,6 +705,7 @@ def _evaluate_force(args: argparse.Namespace) -> int:
     if _report_missing(*(folder / "index.json" for folder in data), weights):
         return EXIT_USAGE
     from craniodrill.perception.force_lstm import (
+        dataset_hash,
         evaluate_force,
         load_force_lstm,
         plot_accuracy_curve,
@@ -708,20 +713,30 @@ def _evaluate_force(args: argparse.Namespace) -> int:
     )
 
     try:
-        result = evaluate_force(load_force_lstm(weights), data, split=args.split)
+        model = load_force_lstm(weights)
+        result = evaluate_force(model, data, split=args.split)
     except ValueError as error:
         print(f"craniodrill: {error}", file=sys.stderr)
         return EXIT_USAGE
     # The fit fusion reads (w2 = acc(dt) / 100) comes from this evaluation, never the
-    # paper's constants.
-    write_accuracy_fit(weights, result["a"], result["b"], split=args.split,
-                       blind_level=result["force_blind_level"])
-    _update_model_card(weights, {
-        "acc_fit": {"a": result["a"], "b": result["b"], "split": args.split},
-        "force_blind_level": result["force_blind_level"],
-        "force_eval": {key: result[key] for key in
-                       ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")},
-    }, "craniodrill evaluate force")
+    # paper's constants. It is stored only for the weights' own dataset: an evaluation on
+    # another one (a new recording, the other kind's) would silently change the fusion
+    # weights of the shipped model.
+    own_dataset = dataset_hash(data) == model.metadata.get("dataset_hash")
+    result["acc_fit_written"] = own_dataset or args.write_fit
+    if result["acc_fit_written"]:
+        write_accuracy_fit(weights, result["a"], result["b"], split=args.split,
+                           blind_level=result["force_blind_level"])
+        _update_model_card(weights, {
+            "acc_fit": {"a": result["a"], "b": result["b"], "split": args.split},
+            "force_blind_level": result["force_blind_level"],
+            "force_eval": {key: result[key] for key in
+                           ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")},
+        }, "craniodrill evaluate force")
+    else:
+        print(f"craniodrill: note: {weights}: trained on another dataset than "
+              f"{', '.join(str(folder) for folder in data)}; its acc_fit (fusion's w2) is "
+              "left as it is (--write-fit stores this one)", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"kind": args.kind, **result, "weights": str(weights),

@@ -151,3 +151,36 @@ def test_train_and_evaluate_force_on_two_dataset_folders(tmp_path):
                    str(tmp_path / "none"), "--out", str(tmp_path / "e2"), "--weights",
                    str(weights), check=False)
     assert missing.returncode == 2 and str(tmp_path / "none") in missing.stderr
+
+
+def test_evaluate_force_keeps_the_fit_of_weights_from_another_dataset(tmp_path):
+    own = _tiny_force_dataset(tmp_path / "own", 0)
+    other = _tiny_force_dataset(tmp_path / "other", 100)
+    weights = tmp_path / "lstm.pt"
+    _run("train", "force", "--kind", "egg", "--data", str(own), "--out", str(weights),
+         "--steps", "2")
+
+    def fit() -> tuple[dict, str]:
+        """The acc_fit in the weights and the evaluate command the card names."""
+        from craniodrill.perception.force_lstm import load_force_lstm
+
+        card = json.loads(weights.with_suffix(".json").read_text())
+        evaluated = [line for line in card["reproduce"] if " evaluate force " in line]
+        return load_force_lstm(weights).metadata["acc_fit"], " ".join(evaluated)
+
+    trained_fit = fit()  # train's own fit, on the validation split; no evaluation yet
+    assert trained_fit[0]["split"] == "val" and trained_fit[1] == ""
+    foreign = _run("evaluate", "force", "--kind", "egg", "--data", str(other),
+                   "--weights", str(weights), "--out", str(tmp_path / "e_other"))
+    assert fit() == trained_fit
+    assert f"{weights}: trained on another dataset than {other}" in foreign.stderr
+    assert not json.loads((tmp_path / "e_other" / "force_eval.json").read_text())[
+        "acc_fit_written"]
+    _run("evaluate", "force", "--kind", "egg", "--data", str(other), "--weights",
+         str(weights), "--out", str(tmp_path / "e_forced"), "--write-fit")
+    forced, command = fit()
+    assert forced["split"] == "test" and f"--data {other} " in command
+    _run("evaluate", "force", "--kind", "egg", "--data", str(own), "--weights",
+         str(weights), "--out", str(tmp_path / "e_own"))
+    assert fit()[0]["split"] == "test" and f"--data {own} " in fit()[1]
+    assert json.loads((tmp_path / "e_own" / "force_eval.json").read_text())["acc_fit_written"]
