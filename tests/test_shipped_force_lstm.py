@@ -2,8 +2,9 @@
 
 The held-out set is the test-split trials of the dataset each network was trained on
 (never seen in training or model selection), committed as ``tests/data/force_heldout_
-<kind>.npz`` (one S x 8 array of rows per trial, ``trial_<seed>``, float32: the network
-computes in float32 anyway).
+<kind>.npz`` (one S x 8 array of rows per trial, ``trial_<seed>``, or
+``trial_<seed>_<mode>`` where the dataset pools recordings in several modes; float32: the
+network computes in float32 anyway).
 """
 
 import json
@@ -22,12 +23,13 @@ from craniodrill.perception.force_lstm import (
 
 DATA = Path(__file__).parent / "data"
 KINDS = ("egg", "mouse")  # the kinds with shipped weights
-# The issue's bar on a fixed held-out set is 70 % (paper: egg 88.6, mouse 77.4). Neither
-# shipped network reaches it now (README, Force-based completion): the egg's 64 % since
-# it no longer reads the tip height (it read 72 % with it, by reading the planner's own
-# depth, which in the loop confirmed its own estimates), the mouse's 59 %. Each is held
-# to what it reached, less a point, and to beating the best constant guess.
-ACC_AT_0_BAR = {"egg": 63.0, "mouse": 58.0}
+# The issue's bar on a fixed held-out set is 70 % (paper: egg 88.6, mouse 77.4). The egg
+# network does not reach it (README, Force-based completion): 64 % since it no longer
+# reads the tip height (it read 72 % with it, by reading the planner's own depth, which
+# in the loop confirmed its own estimates). The mouse network, trained without the height
+# and v_z on image-mode and oracle-mode trials pooled, reads 78 %. Each is held to what
+# it reached, less a point, and to beating the best constant guess.
+ACC_AT_0_BAR = {"egg": 63.0, "mouse": 77.0}
 
 
 @pytest.mark.parametrize("kind", KINDS)
