@@ -39,9 +39,12 @@ class PerceptionConfig:
     camera_in_oracle: bool = False
     # The image network's checkpoint ("": the shipped models/image_net_<kind>.pt).
     image_weights: str = ""
-    # Torch threads of the network in the loop (0: torch's default, one per core). Sweeps
-    # and dataset pools with several workers set 1 so that workers do not oversubscribe.
-    image_threads: int = 0
+    # Torch threads of the network in the loop (0: torch's default, one per core). One:
+    # a second thread saves 0.3 ms of the 5.8 ms a frame in a trial alone, but beside the
+    # LCM emulator on 2 cores the two threads wait on each other, and the camera-to-command
+    # latency p95 doubled (4 paired two-process runs, 2026-12-14: 98-156 ms with torch's
+    # default, 48-79 ms with one). Sweeps and dataset pools set 1 in their workers too.
+    image_threads: int = 1
     # Image mode: bar points closer than this (xy) to the tip are taken as under the
     # drill, besides those the network marks as drill, m.
     image_occlusion_radius: float = 0.5e-3
