@@ -112,14 +112,10 @@ def make_image_completion(scenario: Scenario) -> System:
         raise ScenarioError(
             f"perception.image_test_blur: a Gaussian kernel is 0 (off) or odd, got {blur_kernel}"
         )
-    from craniodrill.perception.image_net import predict
+    from craniodrill.perception.image_net import make_frame_predictor
     from craniodrill.perception.image_training import load_image_net
     from craniodrill.systems.image_completion import ImageCompletion, Pinhole
 
-    if scenario.perception.image_threads > 0:
-        import torch
-
-        torch.set_num_threads(scenario.perception.image_threads)
     try:
         model = load_image_net(path, fuse=True)
     except (ValueError, RuntimeError, KeyError) as error:
@@ -132,7 +128,8 @@ def make_image_completion(scenario: Scenario) -> System:
         principal_point=((camera.width - 1) / 2.0, (camera.height - 1) / 2.0),
     )
     return ImageCompletion(
-        lambda frame: predict(model, frame), pinhole, (camera.width, camera.height),
+        make_frame_predictor(model, scenario.perception.image_threads), pinhole,
+        (camera.width, camera.height),
         center=np.asarray(planner.center, dtype=float), diameter=planner.diameter,
         height=float(nominal_apex(make_arm_plant())[2]), n=planner.n, m=planner.m,
         rate_hz=camera.rate_hz, occlusion_radius=scenario.perception.image_occlusion_radius,

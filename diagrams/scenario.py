@@ -39,7 +39,9 @@ class PerceptionConfig:
     camera_in_oracle: bool = False
     # The image network's checkpoint ("": the shipped models/image_net_<kind>.pt).
     image_weights: str = ""
-    # Torch threads of the network in the loop (0: torch's default, one per core). One:
+    # Torch threads of the network in the loop, set around each frame and restored after
+    # (perception.image_net.make_frame_predictor; 0: the process's, torch's default of
+    # one per core). One:
     # a second thread saves 0.3 ms of the 5.8 ms a frame in a trial alone, but beside the
     # LCM emulator on 2 cores the two threads wait on each other, and the camera-to-command
     # latency p95 doubled (4 paired two-process runs, 2026-12-14: 98-156 ms with torch's

@@ -325,6 +325,25 @@ def predict(model: ImageCompletionNet, rgb_uint8: np.ndarray) -> Prediction:
     return assemble_prediction(infer(model, rgb_uint8), frame_size, model.config.score_threshold)
 
 
+def make_frame_predictor(model: ImageCompletionNet, threads: int = 1):
+    """``predict`` bound to ``model`` for ``systems.image_completion.ImageCompletion``, run
+    with ``threads`` torch threads (0: whatever the process has), restored after each call
+    so that the process's other torch work keeps its own setting."""
+
+    def predict_frame(rgb_uint8: np.ndarray) -> Prediction:
+        previous = torch.get_num_threads()
+        switch = threads > 0 and previous != threads
+        if switch:
+            torch.set_num_threads(threads)
+        try:
+            return predict(model, rgb_uint8)
+        finally:
+            if switch:
+                torch.set_num_threads(previous)
+
+    return predict_frame
+
+
 def measure_fps(
     model: ImageCompletionNet,
     frames: list[np.ndarray],

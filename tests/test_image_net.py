@@ -411,3 +411,17 @@ def test_calibration_is_fitted_into_the_checkpoint(trained, dataset, tmp_path):
     model = load_image_net(path)
     assert model.metadata["bar_calibration"]["reading"] == table["reading"]
     assert model.metadata["dataset_hash"] == trained[1]["dataset_hash"]
+
+
+def test_frame_predictor_runs_on_its_threads_and_restores_the_process_setting(monkeypatch):
+    from craniodrill.perception import image_net
+
+    seen = []
+    monkeypatch.setattr(image_net, "predict", lambda model, frame: seen.append(
+        torch.get_num_threads()) or frame.sum())
+    frame = np.ones((4, 4, 3), np.uint8)
+    torch.set_num_threads(2)  # the module's fixture restores its own setting afterwards
+    assert image_net.make_frame_predictor(None, threads=1)(frame) == 48
+    assert image_net.make_frame_predictor(None, threads=0)(frame) == 48  # 0: as it is
+    assert seen == [1, 2] and torch.get_num_threads() == 2
+    torch.set_num_threads(1)
