@@ -40,12 +40,11 @@ class PerceptionConfig:
     # The image network's checkpoint ("": the shipped models/image_net_<kind>.pt).
     image_weights: str = ""
     # Torch threads of the network in the loop, set around each frame and restored after
-    # (perception.image_net.make_frame_predictor; 0: the process's, torch's default of
-    # one per core). One:
+    # (perception.torch_threads; 0: the process's, torch's default of one per core). One:
     # a second thread saves 0.3 ms of the 5.8 ms a frame in a trial alone, but beside the
     # LCM emulator on 2 cores the two threads wait on each other, and the camera-to-command
-    # latency p95 doubled (4 paired two-process runs, 2026-12-14: 98-156 ms with torch's
-    # default, 48-79 ms with one). Sweeps and dataset pools set 1 in their workers too.
+    # latency p95 was higher in six paired two-process runs out of six (2026-12-14: 64-156
+    # ms with torch's default, 48-79 ms with one). Sweeps and dataset pools set 1 too.
     image_threads: int = 1
     # Image mode: bar points closer than this (xy) to the tip are taken as under the
     # drill, besides those the network marks as drill, m.

@@ -87,6 +87,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812  (the usual torch idiom)
 from torch import nn
 
+from craniodrill.perception.torch_threads import torch_threads
+
 CHECKPOINT_FORMAT = "craniodrill.force_lstm/1"
 INDEX = "index.json"
 CHANNELS = ("force_x", "force_y", "force_z", "x", "y", "z", "v_z", "completion")
@@ -294,14 +296,8 @@ def make_predictor(model: ForceLstm, threads: int = 1):
     steps waits on the other thread (5-10x slower, far worse on a loaded machine)."""
 
     def predict_window(window: np.ndarray) -> np.ndarray:
-        previous = torch.get_num_threads()
-        if previous != threads:
-            torch.set_num_threads(threads)
-        try:
+        with torch_threads(threads):
             return predict(model, window)
-        finally:
-            if previous != threads:
-                torch.set_num_threads(previous)
 
     return predict_window
 

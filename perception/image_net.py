@@ -34,6 +34,7 @@ import torch.nn.functional as F  # noqa: N812  (the usual torch idiom)
 from torch import nn
 
 from craniodrill.perception.annotation import MAP_SIZE, crop_box, paste_box
+from craniodrill.perception.torch_threads import torch_threads
 
 
 @dataclass
@@ -331,15 +332,8 @@ def make_frame_predictor(model: ImageCompletionNet, threads: int = 1):
     so that the process's other torch work keeps its own setting."""
 
     def predict_frame(rgb_uint8: np.ndarray) -> Prediction:
-        previous = torch.get_num_threads()
-        switch = threads > 0 and previous != threads
-        if switch:
-            torch.set_num_threads(threads)
-        try:
+        with torch_threads(threads):
             return predict(model, rgb_uint8)
-        finally:
-            if switch:
-                torch.set_num_threads(previous)
 
     return predict_frame
 
