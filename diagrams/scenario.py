@@ -204,10 +204,15 @@ class Scenario:
 TOUCH_LEVEL_BY_MODE: dict[str, float] = {"oracle": 0.0, "image": 0.05, "image_force": 0.05}
 
 
+def _or_mode_default(value: float, defaults: dict[str, float], scenario: Scenario) -> float:
+    """``value``, or the perception mode's entry of ``defaults`` when it is negative."""
+    return value if value >= 0 else defaults[scenario.perception.mode]
+
+
 def touch_level_for(scenario: Scenario) -> float:
     """``planner.plane_fit_touch_level``, or the mode's default when it is negative."""
-    level = scenario.planner.plane_fit_touch_level
-    return level if level >= 0 else TOUCH_LEVEL_BY_MODE[scenario.perception.mode]
+    return _or_mode_default(scenario.planner.plane_fit_touch_level, TOUCH_LEVEL_BY_MODE,
+                            scenario)
 
 
 # plane_fit_max_residual < 0 resolves per mode. 10 um guards tight mouse skulls, whose ring
@@ -221,8 +226,8 @@ MAX_RESIDUAL_BY_MODE: dict[str, float] = {"oracle": 10e-6, "image": 10e-6, "imag
 
 def max_residual_for(scenario: Scenario) -> float:
     """``planner.plane_fit_max_residual`` (m), or the mode's default when it is negative."""
-    bound = scenario.planner.plane_fit_max_residual
-    return bound if bound >= 0 else MAX_RESIDUAL_BY_MODE[scenario.perception.mode]
+    return _or_mode_default(scenario.planner.plane_fit_max_residual, MAX_RESIDUAL_BY_MODE,
+                            scenario)
 
 
 # Keys whose values come from a fixed set.
