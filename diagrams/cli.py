@@ -153,6 +153,8 @@ def _make_parser() -> argparse.ArgumentParser:
     image.add_argument("--max-time", type=float, default=400.0,
                        help="longest trial, simulated seconds (default 400)")
     image.add_argument("--workers", type=int, default=2, help="parallel trial processes")
+    image.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
+                       default=[], help="scenario override applied to every trial")
     force = dataset_kinds.add_parser(
         "force", help="20 Hz force, tip motion and completion at the drill (index.json, "
         "trials/)"
@@ -447,8 +449,8 @@ def _ablation(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    load_scenario(overrides=args.overrides)  # one-line errors before any process starts
     if args.dataset == "force":
-        load_scenario(overrides=args.overrides)  # one-line errors before any process starts
         return _dataset_force(args)
     from craniodrill.diagrams.dataset import record_image_dataset
 
@@ -456,6 +458,7 @@ def _dataset(args: argparse.Namespace) -> int:
         index = record_image_dataset(
             args.kind, args.trials, Path(args.out), first_seed=args.first_seed,
             frame_period_s=args.frame_period, max_time_s=args.max_time, workers=args.workers,
+            overrides=args.overrides,
         )
     except ValueError as error:
         print(f"craniodrill: {error}", file=sys.stderr)

@@ -67,15 +67,18 @@ def trial_overrides(kind: str, seed: int) -> list[str]:
 
 def record_trial(
     kind: str, seed: int, trial: int, split: str, out_dir: str, frame_period_s: float,
-    max_time_s: float,
+    max_time_s: float, overrides: Sequence[str] = (),
 ) -> list[dict]:
     """Runs one trial and writes its frames and masks; returns their index entries (a
-    picklable entry point for process pools)."""
+    picklable entry point for process pools). ``overrides`` (scenario ``key=value``)
+    come after the trial's own, so they may change any key but the frame rate and time
+    limit, which are this recorder's."""
     from craniodrill.diagrams.scenario import load_scenario
     from craniodrill.diagrams.trial import run_trial
 
     scenario = load_scenario(overrides=[
         *trial_overrides(kind, seed),
+        *overrides,
         f"perception.camera.rate_hz={1.0 / frame_period_s}",
         f"simulation.max_time_s={max_time_s}",
         "simulation.progress=false",
@@ -144,9 +147,12 @@ def record_image_dataset(
     max_time_s: float = 400.0,
     workers: int = 2,
     progress: bool = True,
+    overrides: Sequence[str] = (),
 ) -> dict:
     """Records ``trials`` seeded trials of ``kind`` into ``out_dir`` (module docstring);
-    returns the index (also written to ``out_dir/index.json``)."""
+    returns the index (also written to ``out_dir/index.json``). ``overrides`` (scenario
+    ``key=value``) apply to every trial, e.g. a later stop so that more frames show the
+    groove cut through."""
     if kind not in ("egg", "mouse"):
         raise ValueError(f"dataset: --kind must be egg or mouse, got {kind!r}")
     if trials < 1:
@@ -155,14 +161,16 @@ def record_image_dataset(
     for folder in ("frames", "masks"):
         (out_dir / folder).mkdir(parents=True, exist_ok=True)
     splits = split_of_trials(trials, first_seed)
-    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), frame_period_s, max_time_s)
-            for t in range(trials)]
+    overrides = tuple(overrides)
+    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), frame_period_s, max_time_s,
+             overrides) for t in range(trials)]
     frames = [entry for entries in run_trial_jobs(record_trial, jobs, workers,
                                                   f"dataset {kind}", progress)
               for entry in entries]
     index = make_index(kind, frames, _image_size(out_dir, frames))
     index["recorded_with"] = {"trials": trials, "first_seed": first_seed,
-                              "frame_period_s": frame_period_s, "max_time_s": max_time_s}
+                              "frame_period_s": frame_period_s, "max_time_s": max_time_s,
+                              "overrides": list(overrides)}
     (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
     return index
 

@@ -1,6 +1,8 @@
 """The image dataset recorder: split by trial, files and masks as the contract says."""
 
 import json
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -61,3 +63,27 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
         record_image_dataset("egg", 0, tmp_path)
     with pytest.raises(ValueError, match="--kind must be egg or mouse"):
         record_image_dataset("cat", 1, tmp_path)
+
+
+def test_overrides_apply_to_every_trial_and_are_recorded(tmp_path):
+    """``--set`` reaches the trials (here the camera's size, which the index reports)
+    and the index says what the frames were recorded with."""
+    overrides = ["perception.camera.width=320", "perception.camera.height=240"]
+    index = record_image_dataset("egg", 1, tmp_path, frame_period_s=2.0, max_time_s=3.0,
+                                 workers=1, progress=False, overrides=overrides)
+    assert index["image_size"] == [320, 240]
+    assert len(index["frames"]) == 2  # t = 0 and 2 s
+    assert index["recorded_with"]["overrides"] == overrides
+    image = cv2.imread(str(tmp_path / index["frames"][0]["image"]))
+    assert image.shape == (240, 320, 3)
+
+
+def test_a_bad_override_is_a_one_line_error_before_any_trial(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "craniodrill.diagrams.cli", "dataset", "image", "--kind", "egg",
+         "--trials", "1", "--out", str(tmp_path / "d"), "--set", "planner.no_such_key=1"],
+        capture_output=True, text=True, check=False)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "planner.no_such_key" in lines[0], result.stderr
+    assert not (tmp_path / "d").exists()
