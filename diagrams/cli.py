@@ -734,7 +734,8 @@ def _evaluate_force(args: argparse.Namespace) -> int:
             "acc_fit": {"a": result["a"], "b": result["b"], "split": args.split},
             "force_blind_level": result["force_blind_level"],
             "force_eval": {key: result[key] for key in
-                           ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split")},
+                           ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split",
+                            "over_read_percent")},
         }, "craniodrill evaluate force")
     else:
         print(f"craniodrill: note: {weights}: trained on another dataset than "

@@ -739,7 +739,8 @@ def accuracy_curve(
     tolerance: float = 0.05, stride: int = 1,
 ) -> dict:
     """acc(Δt) over one split's windows (module docstring) and its line fit:
-    {"acc_curve" (K, %), "dt_s" (K, s), "acc_at_0", "a", "b", "n_windows", "tolerance"}."""
+    {"acc_curve" (K, %), "dt_s" (K, s), "acc_at_0", "a", "b", "n_windows", "tolerance"},
+    with ``errors_by_completion`` and ``over_read_percent`` of all outputs."""
     inputs, targets = split_windows(dataset_dir, split, model.config, stride)
     if len(inputs) == 0:
         raise ValueError(f"{_split_error_path(dataset_dir)}: no window in split {split!r}")
@@ -750,10 +751,35 @@ def accuracy_curve(
     return {"acc_curve": [float(v) for v in acc], "dt_s": [float(v) for v in dt],
             "acc_at_0": float(acc[0]), "a": a, "b": b, "n_windows": int(len(inputs)),
             "tolerance": float(tolerance), "split": split,
-            "by_completion": errors_by_completion(predicted, targets, tolerance)}
+            "by_completion": errors_by_completion(predicted, targets, tolerance),
+            "over_read_percent": over_read_percent(predicted, targets),
+            "over_read_rule": f"outputs above truth + {OVER_READ_MARGIN} where truth < "
+                              f"{OVER_READ_BELOW}, % of those"}
 
 
 COMPLETION_BINS = (0.0, 0.3, 0.6, 0.9, 1.0)
+
+# Over-reads on points barely cut: fusion keeps the running maximum of the image and the
+# force, so one prediction well above the truth there is locked in for good (the point
+# counts as more cut than it is: an early stop, or plane fitting misled). An egg network
+# trained on image-mode and oracle-mode recordings pooled read 67.5 % acc(0) on its test
+# split against the shipped one's 60.8 % on the same rows, yet over-read 10 % of the
+# outputs there against 0.6 %, and the full loop went 0/13 (README, Force-based completion).
+OVER_READ_BELOW = 0.3  # truth under which an output is checked, 1
+OVER_READ_MARGIN = 0.2  # an output above truth + this is an over-read, 1
+
+
+def over_read_percent(
+    predicted: np.ndarray, targets: np.ndarray, below: float = OVER_READ_BELOW,
+    margin: float = OVER_READ_MARGIN,
+) -> float:
+    """The share (%) of outputs whose truth is under ``below`` that read more than
+    ``margin`` above it (nan when there is none)."""
+    predicted, targets = np.asarray(predicted, float).ravel(), np.asarray(targets, float).ravel()
+    low = targets < below
+    if not low.any():
+        return float("nan")
+    return float(100.0 * np.mean(predicted[low] > targets[low] + margin))
 
 
 def _in_bins(values: np.ndarray, edges: tuple[float, ...]):

@@ -27,6 +27,7 @@ from craniodrill.perception.force_lstm import (
     load_force_lstm,
     measure_lstm_ms,
     normalisation_of,
+    over_read_percent,
     plot_accuracy_curve,
     predict,
     predict_batch,
@@ -306,6 +307,16 @@ def test_errors_by_completion_bins_by_the_truth():
     # The top bin is closed: 1.0 is in it.
     np.testing.assert_allclose([rows[3]["mae"], rows[3]["bias"], rows[3]["acc"]],
                                [0.125, -0.125, 0.0])
+
+
+def test_over_read_percent_counts_high_outputs_on_points_barely_cut():
+    targets = np.array([[0.0, 0.1, 0.29], [0.3, 0.9, 0.05]])
+    predicted = np.array([[0.25, 0.3, 0.5], [0.9, 0.1, 0.2]])
+    # Truth under 0.3: 0.0 (reads 0.25: over), 0.1 (0.3: exactly 0.2 above, not over),
+    # 0.29 (0.5: over), 0.05 (0.2: not over); 0.3 and 0.9 are not checked.
+    assert over_read_percent(predicted, targets) == pytest.approx(50.0)
+    assert over_read_percent(predicted, targets, margin=0.04) == pytest.approx(100.0)
+    assert np.isnan(over_read_percent([[0.5]], [[0.6]]))
 
 
 def test_signals_by_completion_on_hand_made_rows():

@@ -18,6 +18,7 @@ from craniodrill.perception.force_lstm import (
     accuracy_of_predictions,
     cut_windows,
     load_force_lstm,
+    over_read_percent,
     predict_batch,
 )
 
@@ -71,6 +72,21 @@ def test_shipped_force_lstm_beats_the_accuracy_bar_on_held_out_rows(kind):
     assert accuracy[0] >= best_constant + 5.0
     # Nearer predictions are the better ones, as in the paper's curve.
     assert accuracy[:10].mean() >= accuracy[-10:].mean()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_shipped_force_lstm_rarely_over_reads_points_barely_cut(kind):
+    """Fusion keeps the running maximum, so an over-read is locked in: under 3 % of the
+    held-out outputs whose truth is below 0.3 read more than 0.2 above it (shipped: egg
+    1.1 %, mouse 1.3 %; an egg network with the better acc(0) but 15 % on these rows lost
+    every full-system trial it ran, README *Force-based completion*)."""
+    model = load_force_lstm(Path(MODELS_DIR) / f"force_lstm_{kind}.pt")
+    held_out = np.load(DATA / f"force_heldout_{kind}.npz")
+    windows = [cut_windows(held_out[name].astype(float), model.config.window,
+                           model.config.horizon, stride=4) for name in held_out.files]
+    inputs = np.concatenate([w[0] for w in windows])
+    targets = np.concatenate([w[1] for w in windows])
+    assert over_read_percent(predict_batch(model, inputs), targets) < 3.0
 
 
 def test_the_egg_network_does_not_read_the_planners_bumps_as_cut():
