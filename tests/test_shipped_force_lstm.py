@@ -50,15 +50,22 @@ def test_shipped_force_lstm_loads_with_its_metadata(kind):
     assert any(command.startswith("craniodrill train force") for command in card["reproduce"])
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_shipped_force_lstm_beats_the_accuracy_bar_on_held_out_rows(kind):
+def _shipped_on_held_out(kind: str):
+    """The shipped network of ``kind`` and its held-out windows (inputs, targets), and how
+    many trials they were cut from."""
     model = load_force_lstm(Path(MODELS_DIR) / f"force_lstm_{kind}.pt")
     held_out = np.load(DATA / f"force_heldout_{kind}.npz")
     windows = [cut_windows(held_out[name].astype(float), model.config.window,
                            model.config.horizon, stride=4) for name in held_out.files]
     inputs = np.concatenate([w[0] for w in windows])
     targets = np.concatenate([w[1] for w in windows])
-    assert len(held_out.files) >= 2 and len(inputs) > 1000
+    return model, inputs, targets, len(held_out.files)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_shipped_force_lstm_beats_the_accuracy_bar_on_held_out_rows(kind):
+    model, inputs, targets, trials = _shipped_on_held_out(kind)
+    assert trials >= 2 and len(inputs) > 1000
     accuracy = accuracy_of_predictions(predict_batch(model, inputs), targets,
                                        model.config.tolerance)
     assert accuracy[0] >= ACC_AT_0_BAR.get(kind, 0.0)
@@ -80,12 +87,7 @@ def test_shipped_force_lstm_rarely_over_reads_points_barely_cut(kind):
     held-out outputs whose truth is below 0.3 read more than 0.2 above it (shipped: egg
     1.1 %, mouse 1.3 %; an egg network with the better acc(0) but 15 % on these rows lost
     every full-system trial it ran, README *Force-based completion*)."""
-    model = load_force_lstm(Path(MODELS_DIR) / f"force_lstm_{kind}.pt")
-    held_out = np.load(DATA / f"force_heldout_{kind}.npz")
-    windows = [cut_windows(held_out[name].astype(float), model.config.window,
-                           model.config.horizon, stride=4) for name in held_out.files]
-    inputs = np.concatenate([w[0] for w in windows])
-    targets = np.concatenate([w[1] for w in windows])
+    model, inputs, targets, _ = _shipped_on_held_out(kind)
     assert over_read_percent(predict_batch(model, inputs), targets) < 3.0
 
 
