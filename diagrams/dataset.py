@@ -71,8 +71,8 @@ def record_trial(
 ) -> list[dict]:
     """Runs one trial and writes its frames and masks; returns their index entries (a
     picklable entry point for process pools). ``overrides`` (scenario ``key=value``)
-    come after the trial's own, so they may change any key but the frame rate and time
-    limit, which are this recorder's."""
+    come after the trial's own, so they may change any key but the frame rate, the time
+    limit, the progress bar and the LCM log, which are this recorder's."""
     from craniodrill.diagrams.scenario import load_scenario
     from craniodrill.diagrams.trial import run_trial
 
