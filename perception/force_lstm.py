@@ -305,9 +305,7 @@ def make_predictor(model: ForceLstm, threads: int = 1):
 def measure_lstm_ms(model: ForceLstm, threads: int = 1, repeats: int = 100) -> float:
     """Median wall time (ms) of one ``predict`` with ``threads`` torch threads (1 is the
     deployed setting: ``make_predictor``)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         rng = np.random.default_rng(0)
         window = rng.normal(size=(model.config.window, N_INPUTS)) * model.input_std.numpy()
         window += model.input_mean.numpy()
@@ -319,8 +317,6 @@ def measure_lstm_ms(model: ForceLstm, threads: int = 1, repeats: int = 100) -> f
             predict(model, window)
             times.append(time.perf_counter() - start)
         return float(np.median(times) * 1e3)
-    finally:
-        torch.set_num_threads(previous)
 
 
 # -- datasets ------------------------------------------------------------------------------

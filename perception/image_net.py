@@ -350,9 +350,7 @@ def measure_fps(
     Runs on ``threads`` torch threads (restored afterwards); reports the median and the
     mean time per frame as well.
     """
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         for i in range(warmup):
             predict(model, frames[i % len(frames)])
         times = []
@@ -360,8 +358,6 @@ def measure_fps(
             start = time.perf_counter()
             predict(model, frames[i % len(frames)])
             times.append(time.perf_counter() - start)
-    finally:
-        torch.set_num_threads(previous)
     median = float(np.median(times))
     return {"fps": 1.0 / median, "median_ms": 1e3 * median, "mean_ms": 1e3 * float(np.mean(times))}
 
