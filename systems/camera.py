@@ -27,7 +27,8 @@ changed since the previous call (at 10 Hz the burr moves ~0.16 mm: a few % of th
 the result is the same whatever the call history. Redrawn: the cut's colour from the
 completion c through a ramp (egg: chalky white cut, grey thin shell, the grey-pink
 translucent membrane at c = 1; dry mouse: whiter with depth; wet mouse: a faint pink
-darkening; then the dura), weighted by ``groove_contrast``; relief shading and glints of
+darkening; mouse bone thinner than ``translucent_from`` lets the darker, redder dura show,
+fully once through), weighted by ``groove_contrast``; relief shading and glints of
 the groove's walls from the gradient of the removed depth; a ruptured membrane (egg
 white / blood). Over it, each frame:
 
@@ -102,6 +103,8 @@ class AppearanceConfig:
     )  # membrane (egg) / dura (mouse) seen through the cut at c = 1, RGB 0..1
     groove_contrast: float = 0.75  # weight of the cut colour for c >= 0.35 (0: invisible), 1
     through_opacity: float = 0.9  # weight of the through colour at c = 1, 1
+    translucent_from: float = 1.0  # completion where thinned bone starts to show the
+    # through colour (colour and weight ramp to it from here; 1: only once through), 1
     wet_groove_colour: list[float] = dc.field(
         default_factory=lambda: [0.95, 0.94, 0.91]
     )  # groove_colour at full wetness (mouse), RGB 0..1
@@ -153,12 +156,13 @@ def _mouse_appearance() -> AppearanceConfig:
         wet_darkening=0.12,
         groove_colour=[0.90, 0.83, 0.80],
         deep_colour=[0.97, 0.95, 0.94],
-        through_colour=[0.78, 0.52, 0.52],
+        through_colour=[0.66, 0.36, 0.36],
         groove_contrast=0.55,
-        through_opacity=0.6,
+        through_opacity=0.85,
+        translucent_from=0.9,
         wet_groove_colour=[0.84, 0.66, 0.62],
         wet_deep_colour=[0.80, 0.60, 0.58],
-        wet_through_colour=[0.74, 0.48, 0.48],
+        wet_through_colour=[0.60, 0.30, 0.30],
         wet_groove_contrast=0.22,
         groove_grain=0.35,
         relief_strength=0.35,
@@ -711,11 +715,24 @@ class CameraModel:
         through = mix(look.through_colour, look.wet_through_colour)
         contrast = float(mix(look.groove_contrast, look.wet_groove_contrast))
         c = np.linspace(0.0, 1.0, 256)
-        knots = [0.0, 0.5, 0.85, 0.97, 1.0]
+        translucent = float(look.translucent_from)
+        if not 0.85 < translucent <= 1.0:
+            raise ValueError(
+                f"perception.camera.{self.specimen.config.kind}.translucent_from: "
+                f"{translucent} is not in (0.85, 1]"
+            )
+        # Thin bone lets the dura (with its blood) show through before the cut is through; a
+        # thin eggshell over its membrane shows nothing until it is through (1.0).
+        knots = [0.0, 0.5, 0.85, min(0.97, translucent), 1.0]
         colours = np.stack([groove, groove, deep, deep, through])
         table = np.stack([np.interp(c, knots, colours[:, k]) for k in range(3)])
         self._ramp_colour = (table * self.colour_gain[:, None]).astype(np.float32)
         weight = np.interp(c, [0.0, 0.35, 1.0], [0.0, contrast, contrast])
+        if translucent < 1.0:
+            rising = c > translucent
+            weight[rising] = contrast + (look.through_opacity - contrast) * (
+                (c[rising] - translucent) / (1.0 - translucent)
+            )
         weight[-1] = look.through_opacity  # c = 1 (cut through): the membrane shows
         self._ramp_weight = weight.astype(np.float32)
         self._torn_counts = (np.asarray(look.torn_colour) * self.colour_gain).astype(np.float32)

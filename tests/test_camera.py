@@ -1,6 +1,7 @@
 """The simulated microscope: projection, ground truth, drill, nuisances, the LeafSystem."""
 
 import copy
+import dataclasses as dc
 
 import cv2
 import numpy as np
@@ -234,6 +235,39 @@ def test_mouse_looks_different_and_its_groove_is_harder_to_read(egg, mouse):
         explained[name + "_mean"] = frame.rgb.reshape(-1, 3).mean(0)
     assert np.abs(explained["egg_mean"] - explained["mouse_mean"]).max() > 10.0
     assert explained["mouse"] < 0.6 * explained["egg"]
+
+
+def test_thin_mouse_bone_shows_the_dura_and_a_through_cut_stands_out(mouse):
+    """On the wet mouse the cut barely changes colour while bone remains, but thin bone lets
+    the dura show (``translucent_from``) and a through cut differs far more than a half cut."""
+    model, _ = mouse
+    camera = CameraModel(model, config=CameraConfig(**QUIET))
+    frame = camera.render(graded(model), AWAY, 1.0)
+    uncut = camera.render(model.initial_state(), AWAY, 1.0)
+    change = np.abs(frame.rgb.astype(float) - uncut.rgb.astype(float)).mean(-1)
+    c = frame.completion
+
+    def median_change(lo, hi):
+        return float(np.median(change[(c >= lo) & (c < hi)]))
+
+    half, thin, through = median_change(0.3, 0.6), median_change(0.97, 0.999), median_change(1.0, 2)
+    assert through > 3.0 * half and thin > 2.0 * half
+    look = camera.appearance
+    assert look.translucent_from < 1.0
+    no_dura = CameraModel(
+        model,
+        config=CameraConfig(**QUIET, mouse=dc.replace(look, translucent_from=1.0)),
+    )
+    thin_without = no_dura.render(graded(model), AWAY, 1.0).rgb.astype(float)
+    change_without = np.abs(thin_without - uncut.rgb.astype(float)).mean(-1)
+    assert np.median(change_without[(c >= 0.97) & (c < 0.999)]) < 0.6 * thin
+
+
+def test_translucent_from_out_of_range_is_a_one_line_error_naming_the_key(mouse):
+    model, camera = mouse
+    bad = CameraConfig(mouse=dc.replace(camera.appearance, translucent_from=0.5))
+    with pytest.raises(ValueError, match=r"perception\.camera\.mouse\.translucent_from"):
+        CameraModel(model, config=bad)
 
 
 def test_bleeding_paints_blood_at_active_sites(mouse):
