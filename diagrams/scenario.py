@@ -13,6 +13,7 @@ raise ``ScenarioError`` whose message is one line naming the file and the key pa
 import contextlib
 import dataclasses as dc
 import difflib
+import math
 import types
 import typing
 from pathlib import Path
@@ -85,7 +86,8 @@ class PlannerConfig:
     stop_level: float = 0.85  # ... reach this completion level
     period_s: float = 16.0  # one turn of the circle, s
     center: list[float] = dc.field(default_factory=lambda: [0.0, 0.0])  # (x0, y0) in F_R, m
-    # Plane fitting needs touched points that span at least this arc (rad) ...
+    # Plane fitting needs touched points that span at least this arc (rad; mouse: pi,
+    # KIND_DEFAULTS) ...
     plane_fit_min_arc: float = 1.0
     # ... and at least this many of them.
     plane_fit_min_points: int = 8
@@ -241,11 +243,20 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
-# Specimen defaults that depend on the kind (DESIGN.md ranges): applied to every key a
-# scenario does not set itself, so `--set specimen.kind=mouse` gives a plausible skull.
-KIND_DEFAULTS: dict[str, dict[str, Any]] = {
+# Defaults that depend on the specimen kind, by section: applied to every key a scenario
+# does not set itself, so `--set specimen.kind=mouse` gives a plausible skull (DESIGN.md
+# ranges) and the planner settings that suit it.
+KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "egg": {},
-    "mouse": {"thickness_mm": [0.15, 0.45], "curvature_radius_mm": 9.0, "tilt_deg": 3.0},
+    "mouse": {
+        "specimen": {"thickness_mm": [0.15, 0.45], "curvature_radius_mm": 9.0, "tilt_deg": 3.0},
+        # The ring of a curved mouse skull is not planar: a plane through a short touched
+        # arc, even through the true surface, lies up to 0.5 mm below the rest of the ring
+        # (README, Experiments), and untouched points moved onto it meet uncut bone at
+        # depth (force-limit stops). Over half the ring the fit's residual shows whether
+        # the ring is planar (plane_fit_max_residual), so the plane waits for that.
+        "planner": {"plane_fit_min_arc": math.pi},
+    },
 }
 
 
@@ -286,11 +297,12 @@ def load_scenario(
         _check(Scenario, data, "", source)
     for override in overrides:
         _apply_override(data, override)
-    specimen = data.get("specimen", {})
-    for key, value in KIND_DEFAULTS[specimen.get("kind", SpecimenConfig.kind)].items():
-        specimen.setdefault(key, value)
-    if specimen:
-        data["specimen"] = specimen
+    kind = data.get("specimen", {}).get("kind", SpecimenConfig.kind)
+    for section, defaults in KIND_DEFAULTS[kind].items():
+        values = data.get(section, {})
+        for key, value in defaults.items():
+            values.setdefault(key, value)
+        data[section] = values
     try:
         return yaml_load_typed(schema=Scenario, data=yaml.safe_dump(data), defaults=Scenario())
     except (RuntimeError, ValueError) as error:  # pragma: no cover - _check catches these

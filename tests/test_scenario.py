@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from craniodrill.diagrams.scenario import (
@@ -102,6 +103,18 @@ def test_mouse_gets_mouse_defaults_unless_set():
     own = load_scenario(overrides=["specimen.kind=mouse", "specimen.curvature_radius_mm=7"])
     assert own.specimen.curvature_radius_mm == 7.0
     assert load_scenario().specimen.thickness_mm == [0.30, 0.38]  # eggs keep theirs
+
+
+def test_mouse_plane_waits_for_half_the_ring_unless_set(tmp_path):
+    assert load_scenario().planner.plane_fit_min_arc == 1.0  # eggs: a radian
+    mouse = load_scenario(overrides=["specimen.kind=mouse"])
+    assert mouse.planner.plane_fit_min_arc == pytest.approx(np.pi)
+    assert mouse.planner.v_z == load_scenario().planner.v_z  # the rest of the section stays
+    own = load_scenario(overrides=["specimen.kind=mouse", "planner.plane_fit_min_arc=2"])
+    assert own.planner.plane_fit_min_arc == 2.0
+    path = tmp_path / "mouse.yaml"
+    path.write_text("specimen:\n  kind: mouse\nplanner:\n  plane_fit_min_arc: 1.5\n")
+    assert load_scenario(path).planner.plane_fit_min_arc == 1.5  # a file's own value stays
 
 
 def test_plane_fit_touch_level_follows_the_estimate_unless_set():
