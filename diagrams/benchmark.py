@@ -202,10 +202,15 @@ def benchmark_hardware(scenario: Scenario) -> dict:
     ``craniodrill hardware`` (full system) over UDP multicast in a network namespace."""
     import tempfile
 
-    from craniodrill.hardware.loopback import namespace_available, run_controller_and_emulator
+    from craniodrill.hardware.loopback import (
+        namespace_available,
+        namespace_command,
+        run_controller_and_emulator,
+    )
 
     if not namespace_available():
-        return {"hw_skipped": "cannot make a network namespace here (`unshare -rn` failed)"}
+        return {"hw_skipped": "cannot make a network namespace here (`unshare -n`, `-rn` "
+                              "failed)"}
     results = {}
     for stream, prefix in (("process", "hw_"), ("diagram", "hw_diagram_stream_")):
         with tempfile.TemporaryDirectory() as folder:
@@ -228,10 +233,13 @@ def benchmark_hardware(scenario: Scenario) -> dict:
             f"{prefix}camera_to_command_samples": summary.get("camera_to_command_samples"),
             f"{prefix}skew_force_s_median": summary.get("skew_force_s_median"),
             f"{prefix}realtime_factor": summary.get("realtime_factor"),
+            f"{prefix}command_stream_realtime_priority":
+                summary.get("command_stream_realtime_priority"),
         })
     results["hw_setup"] = (f"controller and emulator processes on this machine, "
                            f"{HARDWARE_BENCH_S:.0f} s each, UDP multicast in a network "
-                           "namespace; hw_*: the default command stream (process), "
+                           f"namespace (`{' '.join(namespace_command())}`); hw_*: the "
+                           "default command stream (process), "
                            "hw_diagram_stream_*: hardware.command_stream=diagram")
     return results
 

@@ -1,14 +1,18 @@
 """Controller and emulator as two processes over UDP multicast LCM on one machine: the
 way the lab's diagram is exercised without the lab (tests, ``craniodrill benchmark``).
 
-Inside a network namespace (``unshare -rn``: a private loopback with a multicast route,
-gone when the processes end) wherever one can be made; the machine's real interfaces are
-never used. ``namespace_available()`` says whether it can.
+Inside a network namespace (a private loopback with a multicast route, gone when the
+processes end) wherever one can be made; the machine's real interfaces are never used.
+``namespace_command()`` says how: ``unshare -n`` where this user may make one alone (root,
+as in CI's container), so the processes keep their scheduling rights and the command
+stream gets the real-time priority it asks for, as on the lab's machine; otherwise
+``unshare -rn``, inside a user namespace too, where no real-time priority is granted.
 """
 
 from __future__ import annotations
 
 import dataclasses as dc
+import functools
 import json
 import shlex
 import subprocess
@@ -19,12 +23,36 @@ from pathlib import Path
 LOOPBACK_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
 
 
+NAMESPACE_COMMANDS = (("unshare", "-n"), ("unshare", "-rn"))
+
+
+@functools.cache
+def namespace_command() -> tuple[str, ...] | None:
+    """The first of ``NAMESPACE_COMMANDS`` that makes a network namespace here (None:
+    neither does)."""
+    for command in NAMESPACE_COMMANDS:
+        try:
+            if subprocess.run([*command, "true"], capture_output=True,
+                              timeout=10).returncode == 0:
+                return command
+        except (OSError, subprocess.TimeoutExpired):
+            continue
+    return None
+
+
 def namespace_available() -> bool:
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], capture_output=True,
-                              timeout=10).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
+    return namespace_command() is not None
+
+
+def in_namespace(script: str) -> list[str]:
+    """The argv that runs the bash ``script`` in a new network namespace whose loopback is
+    up with a multicast route (exit 97 where that fails)."""
+    command = namespace_command()
+    if command is None:
+        raise RuntimeError("cannot make a network namespace here (`unshare -n` and "
+                           "`unshare -rn` failed)")
+    setup = "ip link set lo up && ip route add 224.0.0.0/4 dev lo || exit 97\n"
+    return [*command, "bash", "-c", setup + script]
 
 
 @dc.dataclass
@@ -56,7 +84,6 @@ def run_controller_and_emulator(out_dir: Path, controller_seconds: float,
     common += f" --lcm-url {shlex.quote(LOOPBACK_LCM_URL)}"
     out = shlex.quote(str(out_dir))
     script = f"""
-        ip link set lo up && ip route add 224.0.0.0/4 dev lo || exit 97
         {cli} sim-driver {common} --set simulation.max_time_s={controller_seconds + 8} \
             --out {out}/emulator > {out}/emulator.log 2>&1 &
         {cli} hardware {common} --set simulation.max_time_s={controller_seconds} \
@@ -65,7 +92,7 @@ def run_controller_and_emulator(out_dir: Path, controller_seconds: float,
         wait
         exit $rc
     """
-    result = subprocess.run(["unshare", "-rn", "bash", "-c", script], timeout=timeout_s)
+    result = subprocess.run(in_namespace(script), timeout=timeout_s)
 
     def summary(name: str) -> dict | None:
         path = out_dir / name / "summary.json"

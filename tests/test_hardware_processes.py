@@ -15,7 +15,12 @@ from drake import lcmt_drake_signal, lcmt_force_torque, lcmt_iiwa_command, lcmt_
 from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, CAMERA_LOG
 from craniodrill.hardware.emulator import TRUTH_LOG
 from craniodrill.hardware.log_reader import read_signal_log
-from craniodrill.hardware.loopback import namespace_available, run_controller_and_emulator
+from craniodrill.hardware.loopback import (
+    in_namespace,
+    namespace_available,
+    namespace_command,
+    run_controller_and_emulator,
+)
 
 STALENESS_STOPS = ("stale_arm", "stale_force", "camera_lost")
 SENDER_STAMP = {
@@ -27,7 +32,7 @@ SENDER_STAMP = {
 
 
 @pytest.mark.skipif(not namespace_available(),
-                    reason="cannot make a network namespace here (`unshare -rn` failed)")
+                    reason="cannot make a network namespace here (`unshare -n`, `-rn` failed)")
 def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     run = run_controller_and_emulator(
         tmp_path, 6.0, ["perception.mode=image", "perception.image_threads=1"], timeout_s=240)
@@ -48,6 +53,11 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     assert 0.0 < controller["realtime_factor"] < 1.05
     assert abs(controller["skew_force_s_median"]) < 0.02, controller
     assert controller["camera_to_command_samples"] > 10, controller
+    # The command stream asks for SCHED_FIFO: granted in a namespace of its own (root),
+    # refused inside a user namespace.
+    assert controller["command_stream"] == "process"
+    assert controller["command_stream_realtime_priority"] is (
+        namespace_command() == ("unshare", "-n")), controller
     assert emulator["role"].startswith("sim-driver") and emulator["outcome"] == "timeout"
     truth = read_signal_log(tmp_path / "emulator" / TRUTH_LOG)  # what the controller never saw
     assert truth["c_true"][1].shape[1] == 320 and len(truth["tip"][0]) > 100
@@ -87,7 +97,7 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
 
 
 @pytest.mark.skipif(not namespace_available(),
-                    reason="cannot make a network namespace here (`unshare -rn` failed)")
+                    reason="cannot make a network namespace here (`unshare -n`, `-rn` failed)")
 def test_the_logger_stops_when_its_controller_dies_without_closing(tmp_path):
     import subprocess
     import sys
@@ -103,9 +113,7 @@ print(log._logger.pid, flush=True)
 import time; time.sleep(1.0)  # the logger is up and has its file open
 os._exit(0)  # dies without close(), as a killed controller would
 """
-    run = subprocess.run(["unshare", "-rn", "bash", "-c",
-                          f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
-                          f"{sys.executable} -c {shlex.quote(script)}"],
+    run = subprocess.run(in_namespace(f"{sys.executable} -c {shlex.quote(script)}"),
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     pid = int(run.stdout.split()[0])
