@@ -203,14 +203,14 @@ def benchmark_hardware(scenario: Scenario) -> dict:
     import tempfile
 
     from craniodrill.hardware.loopback import (
+        NAMESPACE_UNAVAILABLE,
         namespace_available,
         namespace_command,
         run_controller_and_emulator,
     )
 
     if not namespace_available():
-        return {"hw_skipped": "cannot make a network namespace here (`unshare -n`, `-rn` "
-                              "failed)"}
+        return {"hw_skipped": NAMESPACE_UNAVAILABLE}
     results = {}
     for stream, prefix in (("process", "hw_"), ("diagram", "hw_diagram_stream_")):
         with tempfile.TemporaryDirectory() as folder:

@@ -24,6 +24,8 @@ LOOPBACK_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
 
 
 NAMESPACE_COMMANDS = (("unshare", "-n"), ("unshare", "-rn"))
+NAMESPACE_UNAVAILABLE = "cannot make a network namespace here ({} failed)".format(
+    " and ".join(f"`{' '.join(command)}`" for command in NAMESPACE_COMMANDS))
 
 
 @functools.cache
@@ -49,8 +51,7 @@ def in_namespace(script: str) -> list[str]:
     up with a multicast route (exit 97 where that fails)."""
     command = namespace_command()
     if command is None:
-        raise RuntimeError("cannot make a network namespace here (`unshare -n` and "
-                           "`unshare -rn` failed)")
+        raise RuntimeError(NAMESPACE_UNAVAILABLE)
     setup = "ip link set lo up && ip route add 224.0.0.0/4 dev lo || exit 97\n"
     return [*command, "bash", "-c", setup + script]
 

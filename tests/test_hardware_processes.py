@@ -1,6 +1,6 @@
 """Controller and emulator as two processes over UDP multicast LCM, inside a network
-namespace this test makes (``unshare -rn``) and that goes when the processes end: the
-machine's real interfaces are never used."""
+namespace this test makes (``unshare -n``, or ``-rn`` where that is refused) and that
+goes when the processes end: the machine's real interfaces are never used."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from craniodrill.hardware.channel_log import ALL_CHANNELS_LOG, CAMERA_LOG
 from craniodrill.hardware.emulator import TRUTH_LOG
 from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.hardware.loopback import (
+    NAMESPACE_COMMANDS,
+    NAMESPACE_UNAVAILABLE,
     in_namespace,
     namespace_available,
     namespace_command,
@@ -32,7 +34,7 @@ SENDER_STAMP = {
 
 
 @pytest.mark.skipif(not namespace_available(),
-                    reason="cannot make a network namespace here (`unshare -n`, `-rn` failed)")
+                    reason=NAMESPACE_UNAVAILABLE)
 def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     run = run_controller_and_emulator(
         tmp_path, 6.0, ["perception.mode=image", "perception.image_threads=1"], timeout_s=240)
@@ -57,7 +59,7 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     # refused inside a user namespace.
     assert controller["command_stream"] == "process"
     assert controller["command_stream_realtime_priority"] is (
-        namespace_command() == ("unshare", "-n")), controller
+        namespace_command() == NAMESPACE_COMMANDS[0]), controller
     assert emulator["role"].startswith("sim-driver") and emulator["outcome"] == "timeout"
     truth = read_signal_log(tmp_path / "emulator" / TRUTH_LOG)  # what the controller never saw
     assert truth["c_true"][1].shape[1] == 320 and len(truth["tip"][0]) > 100
@@ -97,7 +99,7 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
 
 
 @pytest.mark.skipif(not namespace_available(),
-                    reason="cannot make a network namespace here (`unshare -n`, `-rn` failed)")
+                    reason=NAMESPACE_UNAVAILABLE)
 def test_the_logger_stops_when_its_controller_dies_without_closing(tmp_path):
     import subprocess
     import sys
