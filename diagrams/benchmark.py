@@ -28,8 +28,10 @@ Figures (keys of ``benchmark.json``):
   ``HARDWARE_BENCH_S`` over UDP multicast in a network namespace
   (``craniodrill.hardware.loopback``): ``hw_command_period_jitter_ms_p99`` (|interval -
   5 ms| of the ARM8_COMMAND stream), ``hw_camera_to_command_latency_ms_p95`` (a frame's
-  arrival to the first command after the IK solve that follows its image update; see
-  ``craniodrill.hardware.timing``). Both processes share this machine's cores. Measured
+  arrival to the first command after the IK solve that first plans from it, through the
+  controller's chain; ``hw_frame_to_estimate_ms_p95``: to the end of the image update
+  that reads it; ``hw_frame_lock``: whether the controller's clock was locked to the
+  frames; see ``craniodrill.hardware.timing``). Both processes share this machine's cores. Measured
   with the default ``hardware.command_stream: process`` and again
   (``hw_diagram_stream_*``) with ``diagram``.
 - ``parallel_*``: the sweep executor's speed-up: the same ``PARALLEL_TRIALS`` seeded
@@ -231,6 +233,8 @@ def benchmark_hardware(scenario: Scenario) -> dict:
             f"{prefix}camera_to_command_latency_ms_p95":
                 summary.get("camera_to_command_latency_ms_p95"),
             f"{prefix}camera_to_command_samples": summary.get("camera_to_command_samples"),
+            f"{prefix}frame_to_estimate_ms_p95": summary.get("frame_to_estimate_ms_p95"),
+            f"{prefix}frame_lock": summary.get("frame_lock"),
             f"{prefix}skew_force_s_median": summary.get("skew_force_s_median"),
             f"{prefix}realtime_factor": summary.get("realtime_factor"),
             f"{prefix}command_stream_realtime_priority":

@@ -69,6 +69,10 @@ class TrialStart:
 class Controller:
     systems: dict[str, System]
     q_cmd: OutputPort
+    # The periodic chain from a completion estimate to the command, in order: (block,
+    # period s, offset s, update kind) of fusion, z_planner, spline and ik
+    # (``add_controller``; ``craniodrill.hardware.timing.chain_tick``).
+    chain: tuple[tuple[str, float, float, str], ...] = ()
 
     def __getitem__(self, name: str) -> System:
         return self.systems[name]
@@ -182,14 +186,14 @@ def make_force_completion(scenario: Scenario, model) -> System:
     )
 
 
-def make_fusion(scenario: Scenario, force_model=None) -> System:
+def make_fusion(scenario: Scenario, force_model=None, offset_s: float = 0.0) -> System:
     """``fusion``: image only, or image + force with w2 from the model's ``acc_fit``."""
     planner = scenario.planner
     if force_model is None:
-        return Fusion(planner.n, planner.m, planner.rate_hz)
+        return Fusion(planner.n, planner.m, planner.rate_hz, offset_s=offset_s)
     config, fit = force_model.config, force_model.metadata["acc_fit"]
     return Fusion(
-        planner.n, planner.m, planner.rate_hz, force_window=config.horizon,
+        planner.n, planner.m, planner.rate_hz, offset_s=offset_s, force_window=config.horizon,
         force_weights_k=force_weights(config.horizon, config.rate_hz, fit["a"], fit["b"]),
         memory_s=scenario.perception.fusion_memory_s,
         # Measured by `evaluate force` (1.0, no blind range, for weights without it).
@@ -203,8 +207,24 @@ def add_controller(
     sources: Mapping[str, OutputPort],
     start: TrialStart,
     replace: Mapping[str, System] | None = None,
+    stage_offset_s: float = 0.0,
 ) -> Controller:
-    """Adds the controller (see the module docstring) and returns its blocks by name."""
+    """Adds the controller (see the module docstring) and returns its blocks by name.
+
+    All periodic blocks tick together by default. In one step the discrete updates (fusion,
+    z_planner, ik) read the state from before it, so a new completion estimate waits a
+    planner period at fusion -> z_planner and at z_planner -> spline: an image update
+    reaches the IK two periods later. ``stage_offset_s`` > 0 starts the stages that far
+    apart (fusion at 1x, plane_fit and z_planner 2x, spline 3x, ik 4x), so the estimate
+    reaches the command in the same period; the hardware diagram uses it
+    (``hardware.stage_offset_s``). In simulation each extra event time would cost a full
+    pass of Drake's dispatch.
+    """
+    if not 0.0 <= 4 * stage_offset_s < 1.0 / max(scenario.planner.rate_hz, scenario.ik.rate_hz):
+        raise ScenarioError(
+            f"hardware.stage_offset_s: 4 stages of {stage_offset_s} s must fit in one "
+            f"planner period (1/{scenario.planner.rate_hz} s) and be >= 0"
+        )
     replace = dict(replace or {})
     unknown = set(replace) - set(BLOCKS)
     if unknown:
@@ -229,7 +249,9 @@ def add_controller(
         block("force_completion", lambda: make_force_completion(scenario, force_model))
         if with_force else None
     )
-    fusion = block("fusion", lambda: make_fusion(scenario, force_model))
+    offset = {name: k * stage_offset_s for name, k in
+              (("fusion", 1), ("plane_fit", 2), ("z_planner", 2), ("spline", 3), ("ik", 4))}
+    fusion = block("fusion", lambda: make_fusion(scenario, force_model, offset["fusion"]))
     plane_fit = block(
         "plane_fit",
         lambda: PlaneFit(
@@ -241,6 +263,7 @@ def add_controller(
             max_residual=max_residual_for(scenario),
             fit_heights=planner.plane_fit_heights,
             touch_level=touch_level_for(scenario),
+            offset_s=offset["plane_fit"],
         ),
     )
     z_planner = block(
@@ -249,16 +272,17 @@ def add_controller(
             planner.n, planner.v_z, planner.rate_hz, start.z_start,
             max_slope=planner.max_neighbour_slope,
             spacing=np.pi * planner.diameter / planner.n,
+            offset_s=offset["z_planner"],
         ),
     )
     spline = block(
         "spline",
         lambda: Spline(
             center, planner.diameter, planner.n, planner.period_s, planner.rate_hz,
-            phi_start=start.phi_start, t_start=0.0,
+            phi_start=start.phi_start, t_start=0.0, offset_s=offset["spline"],
         ),
     )
-    ik = block("ik", lambda: Ik(kinematics, scenario.ik, start.q))
+    ik = block("ik", lambda: Ik(kinematics, scenario.ik, start.q, offset_s=offset["ik"]))
     supervisor = block(
         "supervisor",
         lambda: Supervisor(
@@ -323,4 +347,9 @@ def add_controller(
         "fusion": fusion, "plane_fit": plane_fit,
         "z_planner": z_planner, "spline": spline, "ik": ik, "supervisor": supervisor,
     }
-    return Controller(systems=systems, q_cmd=supervisor.GetOutputPort("q_cmd"))
+    periods = {"fusion": 1.0 / planner.rate_hz, "z_planner": 1.0 / planner.rate_hz,
+               "spline": 1.0 / planner.rate_hz, "ik": 1.0 / scenario.ik.rate_hz}
+    kinds = {"fusion": "discrete", "z_planner": "discrete", "spline": "unrestricted",
+             "ik": "discrete"}
+    chain = tuple((name, periods[name], offset[name], kinds[name]) for name in periods)
+    return Controller(systems=systems, q_cmd=supervisor.GetOutputPort("q_cmd"), chain=chain)

@@ -56,10 +56,19 @@ from craniodrill.hardware.station import (
     FORCE_SENSOR_CHANNEL,
     make_hardware_station,
 )
-from craniodrill.hardware.timing import TimingProbe, loop_timing
+from craniodrill.hardware.timing import (
+    TimingProbe,
+    collect_arrivals,
+    frame_phase,
+    loop_events,
+    loop_timing,
+    next_tick,
+    wait_until,
+)
 from craniodrill.systems.supervisor import DONE, REASONS
 
 __all__ = ["HardwareError", "HardwareRun", "run_hardware"]
+TIMING_FILE = "timing.json"  # the loop's raw wall times (hardware.timing.loop_events)
 LOGGED_CHANNELS = (ARM_STATUS_CHANNEL, ARM_COMMAND_CHANNEL, FORCE_SENSOR_CHANNEL, CAMERA_CHANNEL,
                    DRILL_STATUS_CHANNEL, DRILL_STOP_CHANNEL)
 
@@ -170,7 +179,8 @@ def build_hardware_trial(
         sources[name] = station.GetOutputPort(name)
     sources["e_stop"] = stop.GetOutputPort("e_stop")
     sources["fault"] = station.GetOutputPort("station.fault")
-    controller = add_controller(builder, scenario, sources, start)
+    controller = add_controller(builder, scenario, sources, start,
+                                stage_offset_s=scenario.hardware.stage_offset_s)
     builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
     sender = builder.AddNamedSystem("drill_status", DrillStatusSender(scenario.planner.n))
     builder.Connect(controller["supervisor"].GetOutputPort("status"), sender.GetInputPort("status"))
@@ -184,11 +194,10 @@ def build_hardware_trial(
     builder.Connect(sender.get_output_port(0), publisher.get_input_port())
     image = controller["image_completion"]
     probe = builder.AddNamedSystem("timing_probe", TimingProbe(
-        len(start.q), 1.0 / scenario.hardware.command_rate_hz,
-        lambda: len(getattr(image, "update_seconds", ())),
+        1.0 / scenario.hardware.command_rate_hz,
+        lambda: len(getattr(image, "update_seconds", ())), controller.chain,
         command_times=streamer.publish_times if streamer is not None else None))
     builder.Connect(station.GetOutputPort("camera.frame_time"), probe.GetInputPort("frame_time"))
-    builder.Connect(controller["ik"].GetOutputPort("q_cmd"), probe.GetInputPort("q_cmd_ik"))
     log = signals = None
     if out_dir is not None:
         log = ChannelLog(lcm, out_dir, tuple(name + suffix for name in LOGGED_CHANNELS),
@@ -248,6 +257,32 @@ class HardwareRun:
         self.simulator.Initialize()
         if self.streamer is not None:
             self.streamer.start()
+        self.frame_lock = self._lock_to_frames(lcm) if realtime else {"frame_lock": "stepped"}
+
+    def _lock_to_frames(self, lcm: DrakeLcmInterface) -> dict:
+        """Starts the real-time clock so that the image updates fall ``frame_lead_s`` after
+        a CAMERA frame's arrival (``hardware.frame_lock_s``); returns what it found."""
+        hardware, camera = self.scenario.hardware, self.scenario.perception.camera
+        if hardware.frame_lock_s <= 0 or hardware.camera_source != "lcm":
+            return {"frame_lock": "off"}
+        frame_period = 1.0 / hardware.camera_rate_hz
+        frames_per_update = hardware.camera_rate_hz / camera.rate_hz
+        if abs(frames_per_update - round(frames_per_update)) > 1e-6:
+            return {"frame_lock": f"off: the image rate {camera.rate_hz} Hz does not divide "
+                                  f"the camera's {hardware.camera_rate_hz} Hz"}
+        channel = CAMERA_CHANNEL + self.scenario.lcm.channel_suffix
+        arrivals = collect_arrivals(lcm, channel, hardware.frame_lock_s)
+        if len(arrivals) < 3:
+            return {"frame_lock": f"off: {len(arrivals)} frames on {channel} in "
+                                  f"{hardware.frame_lock_s} s"}
+        phase, spread = frame_phase(arrivals, frame_period)
+        # The first image update (the next step's, at the current time) runs at this wall
+        # time; every later one a whole number of frame periods after it.
+        start = next_tick(time.perf_counter() + 1e-3, frame_period, phase + hardware.frame_lead_s)
+        wait_until(start)
+        self.simulator.ResetStatistics()
+        return {"frame_lock": "on", "frame_lock_frames": len(arrivals),
+                "frame_lock_arrival_spread_ms": spread * 1e3}
 
     def status(self) -> np.ndarray:
         return self._status_port.Eval(self._supervisor.GetMyContextFromRoot(self.root))
@@ -303,6 +338,7 @@ class HardwareRun:
             "skew_force_s_max_abs": _nan_max_abs(skews[:, 0]),
             "skew_camera_s_max_abs": _nan_max_abs(skews[:, 1]),
             **loop_timing(self.hardware.timing),
+            **self.frame_lock,
             "command_stream": "process" if self.streamer is not None else "diagram",
             "command_stream_realtime_priority": (
                 self.streamer.realtime_priority if self.streamer is not None else None),
@@ -352,4 +388,5 @@ def run_hardware(scenario: Scenario, lcm_url: str | None = None, dry_run: bool =
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out_dir / TIMING_FILE).write_text(json.dumps(loop_events(run.hardware.timing)) + "\n")
     return summary

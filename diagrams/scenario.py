@@ -180,6 +180,19 @@ class HardwareConfig:
     # How ARM8_COMMAND leaves in real time: from a process of its own at a steady rate
     # (process), or from the diagram's publish events (diagram; stepped runs always).
     command_stream: str = "process"
+    # The controller's periodic chain fusion -> plane_fit, z_planner -> spline -> ik ticks
+    # this far apart after the image update (``add_controller``), so a frame reaches the
+    # command within one planner period, not one period per stage; 0: all on one tick,
+    # as in simulation. s
+    stage_offset_s: float = 0.001
+    # Real time with camera_source lcm: before the first step, measure the CAMERA frames'
+    # arrival phase over this long and start the controller's clock so that its image
+    # updates fall frame_lead_s after an arrival (the frame is read as soon as it is in,
+    # not up to a frame period later); 0: off. s
+    frame_lock_s: float = 0.5
+    # How long after a frame's arrival the image update runs: time for the station's
+    # subscriber to take the frame in at a step before it. s
+    frame_lead_s: float = 0.015
     log_camera_every: int = 30  # the all-channel log keeps one CAMERA frame in this many
     jog_step_m: float = 0.0001  # `craniodrill jog`: one key press moves the tip this far, m
 

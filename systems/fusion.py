@@ -136,9 +136,9 @@ class Fusion(LeafSystem):
     ``c_image``: m, in [0, 1]. ``c_force``: K, in [0, 1]. ``c_force_valid``: 1; while it
     is below 0.5 (the force network has no full window yet) c is image-only.
     ``drill_index``: 1, the trajectory index under the drill when ``c_force`` was made.
-    ``c``: n, in [0, 1], never decreasing; updated
-    periodically at ``rate_hz``. ``memory_s`` (s): 0 for the paper's rule, > 0 for the
-    correction carried between passes (module docstring); ``blind_level``: there, force
+    ``c``: n, in [0, 1], never decreasing; updated periodically at ``rate_hz``, first at
+    ``offset_s``. ``memory_s`` (s): 0 for the paper's rule, > 0 for the correction
+    carried between passes (module docstring); ``blind_level``: there, force
     predictions at or above it only raise the image (``fuse_with_memory``).
     """
 
@@ -151,6 +151,7 @@ class Fusion(LeafSystem):
         force_weights_k: np.ndarray | None = None,
         memory_s: float = 0.0,
         blind_level: float = 1.0,
+        offset_s: float = 0.0,
     ):
         super().__init__()
         self._n = n
@@ -169,7 +170,7 @@ class Fusion(LeafSystem):
             self._w2 = np.asarray(force_weights_k, dtype=float)
         self._state = self.DeclareDiscreteState(n)
         self._correction = self.DeclareDiscreteState(n) if self._blend > 0 else None
-        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, offset_s, self._update)
         self.DeclareStateOutputPort("c", self._state)
 
     def _update(self, context, discrete_state) -> None:

@@ -812,8 +812,9 @@ class Ik(LeafSystem):
       command at the update time t against the target at t + command_lead_s (NaN
       without a trajectory); before the first update the status reads "solved".
 
-    Every 1/rate_hz s a periodic discrete update plans from the previous command (so a
-    steady servo lag does not accumulate), linearised at that command. The command stays
+    Every 1/rate_hz s (first at ``offset_s``) a periodic discrete update plans from the
+    previous command (so a steady servo lag does not accumulate), linearised at that
+    command. The command stays
     within ``command_deviation_tolerance`` of the measured joints (a position box, approached
     like a joint limit); when it is further (the arm was pushed or blocked) the plan's
     base moves towards the measurement by at most half of what the velocity and
@@ -824,7 +825,7 @@ class Ik(LeafSystem):
     """
 
     def __init__(self, plant: MultibodyPlant, config: IkConfig | None = None,
-                 q_initial: np.ndarray | None = None):
+                 q_initial: np.ndarray | None = None, offset_s: float = 0.0):
         super().__init__()
         self.set_name("ik")
         self._config = config if config is not None else IkConfig()
@@ -853,7 +854,7 @@ class Ik(LeafSystem):
         initial_status = np.zeros(STATUS_SIZE)
         initial_status[STATUS_SOLVED] = 1.0
         self._status_index = self.DeclareDiscreteState(initial_status)
-        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, offset_s, self._update)
         self.DeclareVectorOutputPort(
             "q_cmd", n, self._calc_q_cmd,
             prerequisites_of_calc={self.time_ticket(), self.xd_ticket()},

@@ -329,8 +329,8 @@ class PlaneFit(LeafSystem):
       z = alpha x + beta y + gamma in F_R; NaN when there is no plane.
 
     The discrete state ``first_touch_z`` (n, m; NaN until then) holds each point's height
-    at the first periodic update (``rate_hz``) that saw it touched; the plane is fitted
-    through those heights, and a point once touched stays touched for the fit.
+    at the first periodic update (``rate_hz``, first at ``offset_s``) that saw it touched;
+    the plane is fitted through those heights, and a point once touched stays touched for the fit.
 
     Direct feedthrough on purpose: both outputs are computed from the current inputs in
     the output calc (a 3-parameter least squares over n points, cheap), not kept in
@@ -359,6 +359,7 @@ class PlaneFit(LeafSystem):
         max_residual: float = 10e-6,
         fit_heights: str = "current",
         touch_level: float = 0.0,
+        offset_s: float = 0.0,
     ):
         super().__init__()
         self._center = np.asarray(center, dtype=float)
@@ -383,7 +384,8 @@ class PlaneFit(LeafSystem):
         self._c = self.DeclareVectorInputPort("c", n)
         self._z_points = self.DeclareVectorInputPort("z_points", n)
         self._first_touch = self.DeclareDiscreteState(np.full(n, np.nan))
-        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._record_first_touch)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, offset_s,
+                                               self._record_first_touch)
         self.DeclareVectorOutputPort("o_z", n, self._calc_offsets)
         self.DeclareVectorOutputPort("plane", 3, self._calc_plane)
 

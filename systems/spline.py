@@ -374,10 +374,11 @@ class Spline(LeafSystem):
     - ``tip_target`` (6): tip position (m) then velocity (m/s) in F_R at the context time,
       evaluated from the stored trajectory.
 
-    The spline is refitted every 1/rate_hz s in a periodic unrestricted update, and once
-    at initialization so that it is valid at t = 0. Set the initial heights before
-    ``Simulator.Initialize``. A periodic refit reads ``z_points`` as it stands before the
-    simultaneous z planner update, so the trajectory lags the points by one period.
+    The spline is refitted every 1/rate_hz s (first at ``offset_s``) in a periodic
+    unrestricted update, and once at initialization so that it is valid at t = 0. Set the
+    initial heights before ``Simulator.Initialize``. A periodic refit reads ``z_points`` as
+    it stands before a simultaneous z planner update, so the trajectory lags the points by
+    one period unless the z planner ticks earlier (the hardware diagram's stage offsets).
     """
 
     def __init__(
@@ -389,6 +390,7 @@ class Spline(LeafSystem):
         rate_hz: float,
         phi_start: float = -math.pi,
         t_start: float = 0.0,
+        offset_s: float = 0.0,
     ):
         super().__init__()
         self._center = tuple(float(value) for value in center)
@@ -404,7 +406,7 @@ class Spline(LeafSystem):
             self._center, self._diameter, np.zeros(n), self._period_s, phi_start, t_start
         )
         self._trajectory_index = self.DeclareAbstractState(AbstractValue.Make(initial))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._refit)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, offset_s, self._refit)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._refit)
         self.DeclareStateOutputPort("tip_trajectory", self._trajectory_index)
         self.DeclareVectorOutputPort(

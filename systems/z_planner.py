@@ -75,9 +75,10 @@ class ZPlanner(LeafSystem):
     - ``o_z`` (n, m): plane-fitting offsets (zeros when plane fitting is off).
     - ``z_points`` (n, m): heights of the trajectory points in F_R (the discrete state).
 
-    Every 1/rate_hz s a periodic discrete update applies ``damper_step``, then (when
-    ``max_slope`` > 0 and ``spacing`` is given) ``limit_neighbour_slope`` with the points
-    ``spacing`` m apart along the circle, dimensionless slope. The output only
+    Every 1/rate_hz s (first at ``offset_s``) a periodic discrete update applies
+    ``damper_step``, then (when ``max_slope`` > 0 and ``spacing`` is given)
+    ``limit_neighbour_slope`` with the points ``spacing`` m apart along the circle,
+    dimensionless slope. The output only
     depends on the state, so ``plane_fit`` may compute ``o_z`` from ``z_points`` without
     an algebraic loop.
     """
@@ -90,6 +91,7 @@ class ZPlanner(LeafSystem):
         z_initial: float | Sequence[float],
         max_slope: float = 0.0,
         spacing: float = 0.0,
+        offset_s: float = 0.0,
     ):
         super().__init__()
         self._n = int(n)
@@ -99,7 +101,7 @@ class ZPlanner(LeafSystem):
         self._c = self.DeclareVectorInputPort("c", self._n)
         self._o_z = self.DeclareVectorInputPort("o_z", self._n)
         self._z_index = self.DeclareDiscreteState(self._heights(z_initial))
-        self.DeclarePeriodicDiscreteUpdateEvent(self._period_s, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period_s, offset_s, self._update)
         self.DeclareStateOutputPort("z_points", self._z_index)
 
     def _heights(self, z: float | Sequence[float]) -> np.ndarray:

@@ -55,6 +55,10 @@ def test_controller_and_emulator_processes_in_a_network_namespace(tmp_path):
     assert 0.0 < controller["realtime_factor"] < 1.05
     assert abs(controller["skew_force_s_median"]) < 0.02, controller
     assert controller["camera_to_command_samples"] > 10, controller
+    # The controller's clock was started on the frames' phase, measured over 0.5 s of
+    # 30 Hz frames.
+    assert controller["frame_lock"] == "on", controller
+    assert controller["frame_lock_frames"] >= 10, controller
     # The command stream asks for SCHED_FIFO: granted in a namespace of its own (root),
     # refused inside a user namespace.
     assert controller["command_stream"] == "process"
