@@ -173,8 +173,9 @@ def load_force_network(scenario: Scenario):
     return model
 
 
-def make_force_completion(scenario: Scenario, model) -> System:
-    """The ``force_completion`` block running ``model`` (a loaded force LSTM)."""
+def make_force_completion(scenario: Scenario, model, offset_s: float = 0.0) -> System:
+    """The ``force_completion`` block running ``model`` (a loaded force LSTM), its first
+    update at ``offset_s``."""
     from craniodrill.perception.force_lstm import make_predictor
     from craniodrill.systems.force_completion import ForceCompletion
 
@@ -183,6 +184,7 @@ def make_force_completion(scenario: Scenario, model) -> System:
         make_predictor(model, threads=scenario.perception.force_threads),
         window=config.window, horizon=config.horizon, rate_hz=config.rate_hz,
         center=np.asarray(scenario.planner.center, dtype=float), n=scenario.planner.n,
+        offset_s=offset_s,
     )
 
 
@@ -216,7 +218,8 @@ def add_controller(
     planner period at fusion -> z_planner and at z_planner -> spline: an image update
     reaches the IK two periods later. ``stage_offset_s`` > 0 starts the stages that far
     apart (fusion at 1x, plane_fit and z_planner 2x, spline 3x, ik 4x), so the estimate
-    reaches the command in the same period; the hardware diagram uses it
+    reaches the command in the same period, and the force network half its period after
+    the image updates; the hardware diagram uses it
     (``hardware.stage_offset_s``). In simulation each extra event time would cost a full
     pass of Drake's dispatch.
     """
@@ -245,8 +248,13 @@ def add_controller(
     force_model = None
     if with_force and not ("force_completion" in replace and "fusion" in replace):
         force_model = load_force_network(scenario)
+    # Staged (hardware): the force network runs half its period away from the image
+    # updates (both on multiples of 0.05 s otherwise), off the frame's path to the command.
+    force_offset = (0.5 / force_model.config.rate_hz
+                    if stage_offset_s > 0 and force_model is not None else 0.0)
     force_completion = (
-        block("force_completion", lambda: make_force_completion(scenario, force_model))
+        block("force_completion",
+              lambda: make_force_completion(scenario, force_model, force_offset))
         if with_force else None
     )
     offset = {name: k * stage_offset_s for name, k in

@@ -195,7 +195,9 @@ def build_hardware_trial(
     image = controller["image_completion"]
     probe = builder.AddNamedSystem("timing_probe", TimingProbe(
         1.0 / scenario.hardware.command_rate_hz,
-        lambda: len(getattr(image, "update_seconds", ())), controller.chain,
+        lambda: len(getattr(image, "update_seconds", ())),
+        (*controller.chain, ("arm.command_gate", 1.0 / scenario.hardware.command_rate_hz, 0.0,
+                             "discrete")),
         command_times=streamer.publish_times if streamer is not None else None))
     builder.Connect(station.GetOutputPort("camera.frame_time"), probe.GetInputPort("frame_time"))
     log = signals = None
@@ -257,6 +259,7 @@ class HardwareRun:
         self.simulator.Initialize()
         if self.streamer is not None:
             self.streamer.start()
+        self.frame_lock_start: tuple[float, float, float] | None = None
         self.frame_lock = self._lock_to_frames(lcm) if realtime else {"frame_lock": "stepped"}
 
     def _lock_to_frames(self, lcm: DrakeLcmInterface) -> dict:
@@ -281,6 +284,7 @@ class HardwareRun:
         start = next_tick(time.perf_counter() + 1e-3, frame_period, phase + hardware.frame_lead_s)
         wait_until(start)
         self.simulator.ResetStatistics()
+        self.frame_lock_start = (start, frame_period, hardware.frame_lead_s)
         return {"frame_lock": "on", "frame_lock_frames": len(arrivals),
                 "frame_lock_arrival_spread_ms": spread * 1e3}
 
@@ -388,5 +392,8 @@ def run_hardware(scenario: Scenario, lcm_url: str | None = None, dry_run: bool =
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        (out_dir / TIMING_FILE).write_text(json.dumps(loop_events(run.hardware.timing)) + "\n")
+        events = loop_events(run.hardware.timing)
+        if run.frame_lock_start is not None:  # wall time of t = 0, frame period, lead
+            events["frame_lock_start"] = list(run.frame_lock_start)
+        (out_dir / TIMING_FILE).write_text(json.dumps(events) + "\n")
     return summary

@@ -192,7 +192,7 @@ class HardwareConfig:
     frame_lock_s: float = 0.5
     # How long after a frame's arrival the image update runs: time for the station's
     # subscriber to take the frame in at a step before it. s
-    frame_lead_s: float = 0.015
+    frame_lead_s: float = 0.012
     log_camera_every: int = 30  # the all-channel log keeps one CAMERA frame in this many
     jog_step_m: float = 0.0001  # `craniodrill jog`: one key press moves the tip this far, m
 

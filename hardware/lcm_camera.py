@@ -141,6 +141,13 @@ class ImageArrayReceiver(LeafSystem):
     (``header.utime``), NaN before the first frame. A message that cannot be read keeps
     the last good frame (so the monitor sees the camera as lost) and counts in
     ``bad_messages``; its error text is kept in ``last_error``.
+
+    A per-step *discrete* update decodes a new message: Drake applies the subscriber's
+    (unrestricted) update of the same step first, so a frame is decoded in the step that
+    receives it, not one step later as an unrestricted update would. The discrete state
+    is [frame time s, utime seen, utime of the frame shown]; the decoded frames (the
+    latest two) live in the system, keyed by their utime, as the IK's solver does;
+    cloned contexts share them.
     """
 
     def __init__(self, width: int, height: int):
@@ -149,11 +156,14 @@ class ImageArrayReceiver(LeafSystem):
         self._message = self.DeclareAbstractInputPort(
             "lcmt_image_array", AbstractValue.Make(lcmt_image_array())
         )
-        blank = np.zeros((height, width, 3), np.uint8)
-        self._frame = self.DeclareAbstractState(AbstractValue.Make(blank))
-        self._time = self.DeclareDiscreteState([np.nan, -1.0])  # frame time, utime seen
-        self.DeclarePerStepUnrestrictedUpdateEvent(self._update)
-        self.DeclareStateOutputPort("rgb_image", self._frame)
+        self._blank = np.zeros((height, width, 3), np.uint8)
+        self._frames: dict[float, np.ndarray] = {}
+        self._time = self.DeclareDiscreteState([np.nan, -1.0, -1.0])
+        self.DeclarePerStepDiscreteUpdateEvent(self._update)
+        self.DeclareAbstractOutputPort(
+            "rgb_image", lambda: AbstractValue.Make(self._blank), self._calc_rgb,
+            prerequisites_of_calc={self.xd_ticket()},
+        )
         self.DeclareVectorOutputPort(
             "frame_time", 1, lambda context, output: output.SetFromVector(
                 context.get_discrete_state(self._time).value()[:1]
@@ -162,7 +172,11 @@ class ImageArrayReceiver(LeafSystem):
         self.bad_messages = 0
         self.last_error = ""
 
-    def _update(self, context, state) -> None:
+    def _calc_rgb(self, context, output) -> None:
+        shown = context.get_discrete_state(self._time).value()[2]
+        output.set_value(self._frames.get(shown, self._blank))
+
+    def _update(self, context, discrete_state) -> None:
         message = self._message.Eval(context)
         if message.num_images < 1:
             return  # nothing received yet
@@ -175,10 +189,12 @@ class ImageArrayReceiver(LeafSystem):
         except CameraMessageError as error:
             self.bad_messages += 1
             self.last_error = str(error)
-            state.get_mutable_discrete_state(self._time).SetFromVector([times[0], utime])
+            discrete_state.get_mutable_vector().SetFromVector([times[0], utime, times[2]])
             return
-        state.get_mutable_abstract_state(self._frame).set_value(fit_frame(rgb, *self._size))
-        state.get_mutable_discrete_state(self._time).SetFromVector([utime * 1e-6, utime])
+        self._frames[utime] = fit_frame(rgb, *self._size)
+        for old in [key for key in self._frames if key not in (utime, times[2])]:
+            del self._frames[old]
+        discrete_state.get_mutable_vector().SetFromVector([utime * 1e-6, utime, utime])
 
 
 class ImageArraySender(LeafSystem):

@@ -2,17 +2,18 @@
 
 - Command period jitter: how far apart (wall clock) consecutive ``ARM8_COMMAND`` publish
   events are, against the command period.
-- Camera-to-command latency: from a frame's arrival at the station to the first command
-  published after the IK solve that first plans from it: the image update reads the
-  latest frame to have arrived, and its estimate then passes the controller's periodic
-  chain (fusion, z_planner, spline, ik), each stage at its first tick that sees the one
-  before's update. In one step Drake applies the unrestricted updates (image_completion,
-  spline) first, and the discrete ones (fusion, z_planner, ik) then see them; discrete
-  updates of one step all read the state from before the step. So a stage sees an update
-  at its own tick at the same time only when the update was unrestricted and the stage is
-  discrete. The probe follows the chain by the stages' periods, offsets and kinds
-  (``Controller.chain``) on the simulated clock, and takes the wall time of the IK tick
-  it reaches.
+- Camera-to-command latency: from a frame's arrival at the station to the first
+  ``ARM8_COMMAND`` that carries the IK's plan from it. The image update reads the latest
+  frame to have arrived; its estimate then passes the controller's periodic chain
+  (fusion, z_planner, spline, ik; ``Controller.chain``), the station's command gate, and
+  the command publish (the diagram's, or the hand-off to the stream process and that
+  process's next message). Each stage takes it at its first tick that sees the one
+  before's update: in one step Drake applies the unrestricted updates (image_completion,
+  spline) first, and the discrete ones (fusion, z_planner, ik, the gate) then see them;
+  the discrete updates of one step all read the state from before it; a publish at t sees
+  the updates made before t. The probe follows the chain on the simulated clock by the
+  stages' periods, offsets and kinds, and takes the wall time at which the publish it
+  reaches ran.
 - Frame to estimate: from a frame's arrival to the end of the image update that reads it.
 """
 
@@ -59,10 +60,12 @@ class TimingProbe(LeafSystem):
         - frame_time
 
     ``image_updates`` is a callable returning how many network updates the image block has
-    made so far (its ``update_seconds`` list's length). ``chain``: the controller's
-    periodic stages from the image estimate to the IK, (name, period s, offset s, kind) in
-    order, the IK last (``chain_tick``). ``command_times``: the list a
-    ``CommandStreamer`` appends its publish times to, where one sends the commands.
+    made so far (its ``update_seconds`` list's length). ``chain``: the periodic stages
+    from the image estimate to the command, (name, period s, offset s, kind) in order: the
+    controller's (the IK among them), then the station's command gate (``chain_tick``);
+    the command publishes (or hand-offs) every ``command_period`` from t = 0.
+    ``command_times``: the list a ``CommandStreamer`` appends its publish times to, where
+    one sends the commands.
     """
 
     def __init__(self, command_period: float, image_updates,
@@ -72,28 +75,29 @@ class TimingProbe(LeafSystem):
         self._frame_time = self.DeclareVectorInputPort("frame_time", 1)
         self._image_updates = image_updates
         self.chain = tuple(chain)
-        _, self._ik_period, self._ik_offset, _ = self.chain[-1]
         self.command_period = command_period
         self.arrivals: list[float] = []  # wall time of each new frame
         # (wall, arrival of the frame read, simulated time of the update)
         self.image_done: list[tuple[float, float, float]] = []
-        self.ik_ticks: dict[int, float] = {}  # IK tick index -> wall time after its update
+        # Command publish k (at k * command_period) -> the wall time it ran (the end of
+        # the step that reached it, with this system's per-step publish).
+        self.publish_steps: dict[int, float] = {}
         # Publish times of the commands: the streamer's own (real time), or this
         # system's periodic event, which falls in the same step as the diagram's publisher.
         self.commands: list[float] = command_times if command_times is not None else []
-        self._own_commands = command_times is None
+        self.own_commands = command_times is None
         self._last_frame = np.nan
         self._last_updates = 0
         self._step_time: float | None = None  # the context time at the previous call
         self.DeclarePerStepPublishEvent(self._watch)
-        if self._own_commands:
+        if self.own_commands:
             self.DeclarePeriodicPublishEvent(command_period, 0.0, self._command)
 
-    def ik_tick_index(self, t: float) -> int | None:
-        """k when ``t`` is the IK's k-th tick (offset + k * period), else None."""
-        k = round((t - self._ik_offset) / self._ik_period)
-        on_tick = abs(self._ik_offset + k * self._ik_period - t) < 1e-9 * self._ik_period
-        return k if on_tick and k >= 0 else None
+    def publish_index(self, t_update: float) -> int:
+        """k of the first command publish that carries what an image update at
+        ``t_update`` led to."""
+        t = chain_tick(t_update, self.chain)
+        return round(next_tick(t, self.command_period, 0.0) / self.command_period)
 
     def _watch(self, context) -> EventStatus:
         # A per-step publish ends each step (and Initialize): its context is at the step's
@@ -101,6 +105,9 @@ class TimingProbe(LeafSystem):
         # call's time, in real time just before this call.
         now = time.perf_counter()
         t, self._step_time = self._step_time, context.get_time()
+        k = round(self._step_time / self.command_period)
+        if abs(k * self.command_period - self._step_time) < 1e-9 * self.command_period:
+            self.publish_steps.setdefault(k, now)
         if t is None:
             return EventStatus.Succeeded()
         # An image update in this step read the frame held before it: count it first.
@@ -112,9 +119,6 @@ class TimingProbe(LeafSystem):
         if np.isfinite(frame) and frame != self._last_frame:
             self._last_frame = frame
             self.arrivals.append(now)
-        k = self.ik_tick_index(t)
-        if k is not None:
-            self.ik_ticks.setdefault(k, now)
         return EventStatus.Succeeded()
 
     def _command(self, context) -> EventStatus:
@@ -122,18 +126,26 @@ class TimingProbe(LeafSystem):
         return EventStatus.Succeeded()
 
 
+def _command_sent(probe: TimingProbe, t_update: float, commands: np.ndarray) -> float | None:
+    """The wall time the first command carrying an image update's result left, or None
+    (the run ended first)."""
+    handed = probe.publish_steps.get(probe.publish_index(t_update))
+    if handed is None or probe.own_commands:  # the diagram's publish is the message
+        return handed
+    sent = commands[commands >= handed]  # the stream process's next message
+    return float(sent[0]) if len(sent) else None
+
+
 def loop_events(probe: TimingProbe) -> dict:
     """The probe's raw wall times (``time.perf_counter``, s), for ``timing.json``: frame
-    arrivals; image updates as [wall, arrival of the frame read, simulated time]; the
-    IK ticks the chain reaches from each image update, as [image update's wall, IK tick's
-    wall or null]; command publishes."""
-    reached = []
-    for done, _, t_update in probe.image_done:
-        k = probe.ik_tick_index(chain_tick(t_update, probe.chain))
-        reached.append([done, probe.ik_ticks.get(k)])
-    return {"arrivals": list(probe.arrivals), "image_updates": [list(e) for e in probe.image_done],
-            "chain": [list(stage) for stage in probe.chain], "ik_reached": reached,
-            "commands": list(probe.commands)}
+    arrivals; image updates as [wall, arrival of the frame read, simulated time, the wall
+    time the first command carrying it left or null]; the chain; command publishes."""
+    commands = np.asarray(list(probe.commands))
+    updates = [[done, arrival, t, _command_sent(probe, t, commands)]
+               for done, arrival, t in probe.image_done]
+    return {"arrivals": list(probe.arrivals), "image_updates": updates,
+            "chain": [list(stage) for stage in probe.chain],
+            "command_period": probe.command_period, "commands": commands.tolist()}
 
 
 def loop_timing(probe: TimingProbe, skip_s: float = 2.0) -> dict:
@@ -153,13 +165,10 @@ def loop_timing(probe: TimingProbe, skip_s: float = 2.0) -> dict:
         if arrival < start:
             continue
         to_estimate.append((done - arrival) * 1e3)
-        k = probe.ik_tick_index(chain_tick(t_update, probe.chain))
-        if k not in probe.ik_ticks:
+        sent = _command_sent(probe, t_update, commands)
+        if sent is None:
             break
-        sent = commands[commands >= probe.ik_ticks[k]]
-        if not len(sent):
-            break
-        latencies.append((sent[0] - arrival) * 1e3)
+        latencies.append((sent - arrival) * 1e3)
     if to_estimate:
         result["frame_to_estimate_ms_p50"] = float(np.percentile(to_estimate, 50))
         result["frame_to_estimate_ms_p95"] = float(np.percentile(to_estimate, 95))

@@ -130,8 +130,9 @@ class ForceCompletion(LeafSystem):
 
     ``predict(window (L, 7) raw SI units) -> (K,)`` is the deployed network
     (``perception.force_lstm.predict`` bound to a loaded model). A periodic unrestricted
-    update at ``rate_hz`` pushes the tick's features and, once the window is full, runs
-    ``predict``; the outputs copy from the state. ``center`` is the circle centre (2, m).
+    update at ``rate_hz`` (first at ``offset_s``) pushes the tick's features and, once the
+    window is full, runs ``predict``; the outputs copy from the state. ``center`` is the
+    circle centre (2, m).
     """
 
     def __init__(
@@ -142,6 +143,7 @@ class ForceCompletion(LeafSystem):
         rate_hz: float = 20.0,
         center: tuple[float, float] | np.ndarray = (0.0, 0.0),
         n: int = 320,
+        offset_s: float = 0.0,
     ):
         super().__init__()
         self._predict = predict
@@ -159,7 +161,7 @@ class ForceCompletion(LeafSystem):
         )
         # c_force (K), the valid flag (1), the drill index of the prediction (1).
         self._output = self.DeclareDiscreteState(self._horizon + 2)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, offset_s, self._update)
         from_state = {self.discrete_state_ticket(self._output)}
         self.DeclareVectorOutputPort("c_force", self._horizon, self._calc_c_force, from_state)
         self.DeclareVectorOutputPort("c_force_valid", 1, self._calc_valid, from_state)
