@@ -155,6 +155,13 @@ def _make_parser() -> argparse.ArgumentParser:
     image.add_argument("--workers", type=int, default=2, help="parallel trial processes")
     image.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
                        default=[], help="scenario override applied to every trial")
+    merge = dataset_kinds.add_parser(
+        "merge", help="one image dataset of several recorded ones (an index.json whose "
+        "paths point into them; splits kept)"
+    )
+    merge.add_argument("sources", metavar="SRC", nargs="+", help="recorded dataset folders")
+    merge.add_argument("--out", metavar="DIR", required=True)
+    merge.set_defaults(overrides=[])
     force = dataset_kinds.add_parser(
         "force", help="20 Hz force, tip motion and completion at the drill (index.json, "
         "trials/)"
@@ -452,6 +459,17 @@ def _dataset(args: argparse.Namespace) -> int:
     load_scenario(overrides=args.overrides)  # one-line errors before any process starts
     if args.dataset == "force":
         return _dataset_force(args)
+    if args.dataset == "merge":
+        from craniodrill.diagrams.dataset import merge_image_datasets
+
+        try:
+            index = merge_image_datasets(args.sources, args.out)
+        except ValueError as error:
+            print(f"craniodrill: {error}", file=sys.stderr)
+            return EXIT_USAGE
+        print(json.dumps({"out": str(args.out), "frames": len(index["frames"]),
+                          "counts": index["counts"]}, indent=2))
+        return 0
     from craniodrill.diagrams.dataset import record_image_dataset
 
     try:
@@ -607,8 +625,14 @@ def _train_force(args: argparse.Namespace) -> int:
 
 def _dataset_command(data: Path, what: str) -> str | None:
     """The ``craniodrill dataset <what>`` command that recorded ``data``, from its index's
-    ``recorded_with`` (None for a dataset without it)."""
+    ``recorded_with`` (None for a dataset without it); for a merged one, the commands
+    that recorded its sources and the merge, joined by ``&&``."""
     index = json.loads((data / "index.json").read_text())
+    if index.get("merged_from"):
+        sources = [Path(source["dir"]) for source in index["merged_from"]]
+        recorded = [_dataset_command(source, what) for source in sources]
+        merge = " ".join(["craniodrill dataset merge", *map(str, sources), "--out", str(data)])
+        return " && ".join([command for command in recorded if command] + [merge])
     recorded = index.get("recorded_with")
     if not recorded:
         return None

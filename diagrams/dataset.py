@@ -21,6 +21,7 @@ augmentations (flip, rotate, crop, brightness/contrast) are applied at training 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -171,6 +172,41 @@ def record_image_dataset(
     index["recorded_with"] = {"trials": trials, "first_seed": first_seed,
                               "frame_period_s": frame_period_s, "max_time_s": max_time_s,
                               "overrides": list(overrides)}
+    (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
+    return index
+
+
+def merge_image_datasets(sources: Sequence[str | Path], out_dir: str | Path) -> dict:
+    """One dataset of several recorded ones, without copying a frame: ``out_dir/index.json``
+    lists every source's frames with paths relative to ``out_dir``, trials renumbered to
+    stay distinct, and each frame's split kept (a trial stays in the split its recording
+    gave it). The sources must be of one kind and image size; returns the index."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames: list[dict] = []
+    merged_from, kinds, sizes = [], set(), set()
+    first_trial = 0
+    for source in map(Path, sources):
+        path = source / INDEX
+        if not path.is_file():
+            raise ValueError(f"dataset merge: {path}: no dataset")
+        index = json.loads(path.read_text())
+        kinds.add(index["kind"])
+        sizes.add(tuple(index["image_size"]))
+        trials = {frame["trial"] for frame in index["frames"]}
+        renumber = {trial: first_trial + rank for rank, trial in enumerate(sorted(trials))}
+        prefix = Path(os.path.relpath(source.resolve(), out_dir.resolve()))
+        for frame in index["frames"]:
+            frames.append({**frame, "image": str(prefix / frame["image"]),
+                           "mask": str(prefix / frame["mask"]),
+                           "trial": renumber[frame["trial"]]})
+        first_trial += len(trials)
+        merged_from.append({"dir": str(source), "recorded_with": index.get("recorded_with")})
+    if len(kinds) > 1 or len(sizes) > 1:
+        raise ValueError(f"dataset merge: the sources mix kinds {sorted(kinds)} or image "
+                         f"sizes {sorted(sizes)}")
+    index = make_index(kinds.pop(), frames, list(sizes.pop()))
+    index["merged_from"] = merged_from
     (out_dir / INDEX).write_text(json.dumps(index, indent=1) + "\n")
     return index
 

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -87,3 +88,44 @@ def test_a_bad_override_is_a_one_line_error_before_any_trial(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "planner.no_such_key" in lines[0], result.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_merged_datasets_keep_splits_and_point_at_the_recorded_frames(tiny_dataset, tmp_path):
+    from craniodrill.diagrams.cli import _dataset_command
+    from craniodrill.diagrams.dataset import merge_image_datasets
+    from craniodrill.perception.annotation import load_frame, read_index
+
+    source, recorded = tiny_dataset
+    out = tmp_path / "merged"
+    index = merge_image_datasets([source, source], out)
+    assert read_index(out) == index
+    assert len(index["frames"]) == 2 * len(recorded["frames"])
+    trials = {frame["trial"] for frame in index["frames"]}
+    assert trials == set(range(2 * len({f["trial"] for f in recorded["frames"]})))
+    for split in ("train", "val", "test"):
+        assert index["counts"][split] == 2 * recorded["counts"][split]
+    # Each frame points at the recorded file (resolved from out/) and keeps its split.
+    by_name = {Path(f["image"]).name: f for f in recorded["frames"]}
+    for frame in index["frames"]:
+        original = by_name[Path(frame["image"]).name]
+        assert (out / frame["image"]).resolve() == (source / original["image"]).resolve()
+        assert (out / frame["mask"]).resolve() == (source / original["mask"]).resolve()
+        assert frame["split"] == original["split"]
+        image, mask = load_frame(out, frame, index["image_size"])
+        assert image.shape == (480, 640, 3) and mask.shape == image.shape
+    command = _dataset_command(out, "image")
+    assert command.count("craniodrill dataset image") == 2
+    assert command.endswith(f"craniodrill dataset merge {source} {source} --out {out}")
+
+
+def test_merging_different_kinds_is_a_one_line_error(tiny_dataset, tmp_path):
+    from craniodrill.diagrams.dataset import merge_image_datasets
+
+    source, recorded = tiny_dataset
+    other = tmp_path / "egg"
+    other.mkdir()
+    (other / "index.json").write_text(json.dumps({**recorded, "kind": "egg"}))
+    with pytest.raises(ValueError, match=r"^dataset merge: the sources mix kinds"):
+        merge_image_datasets([source, other], tmp_path / "merged")
+    with pytest.raises(ValueError, match=r"^dataset merge: .*index.json: no dataset"):
+        merge_image_datasets([tmp_path / "nothing"], tmp_path / "merged")
