@@ -30,6 +30,7 @@ from craniodrill.hardware.emulator import EmulatorRun
 from craniodrill.hardware.lcm_camera import encode_image_array
 from craniodrill.hardware.log_reader import read_signal_log
 from craniodrill.hardware.loopback import run_stepped_pair
+from craniodrill.hardware.timing import loop_events
 from craniodrill.systems.supervisor import DONE, DRILLING, REASONS
 
 STEP = 0.005  # s, both sides advance in these steps (the command period)
@@ -219,6 +220,19 @@ def test_controller_and_emulator_stepped_together_over_lcm(tmp_path):
     signals = read_signal_log(tmp_path / SIGNAL_LOG)
     assert {"q", "q_cmd", "tip", "force", "status", "c", "c_image"} <= set(signals)
     assert "c_true" not in signals  # no ground truth on the controller's side
+    # The timing probe follows each image update through the staged chain: fusion
+    # +1 ms, z_planner +2, spline +3, IK +4, the gate at the next 5 ms tick, and the
+    # command publish after it, 10 ms after the update.
+    probe = run.hardware.timing
+    assert run.summary()["frame_lock"] == "stepped"
+    update_times = [t for _, _, t in probe.image_done]
+    assert len(update_times) >= 25
+    np.testing.assert_allclose(np.diff(update_times), 0.1, atol=1e-9)
+    for t in update_times:
+        assert probe.publish_index(t) == round((t + 0.010) / probe.command_period)
+    events = loop_events(probe)
+    sent = [(update[0], update[3]) for update in events["image_updates"]]
+    assert all(left is not None and left >= done for done, left in sent[:-1])
 
 
 def test_a_dry_run_never_commands_motion():
