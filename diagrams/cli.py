@@ -623,15 +623,18 @@ def _train_force(args: argparse.Namespace) -> int:
     return 0
 
 
-def _dataset_command(data: Path, what: str) -> str | None:
+def _dataset_command(data: Path, what: str, out: str | None = None) -> str | None:
     """The ``craniodrill dataset <what>`` command that recorded ``data``, from its index's
     ``recorded_with`` (None for a dataset without it); for a merged one, the commands
     that recorded its sources and the merge, joined by ``&&``."""
     index = json.loads((data / "index.json").read_text())
     if index.get("merged_from"):
-        sources = [Path(source["dir"]) for source in index["merged_from"]]
-        recorded = [_dataset_command(source, what) for source in sources]
-        merge = " ".join(["craniodrill dataset merge", *map(str, sources), "--out", str(data)])
+        sources = index["merged_from"]
+        # Each source read where it lies from this folder, named as the merge was given it.
+        recorded = [_dataset_command(data / source["path"], what, source["dir"])
+                    for source in sources]
+        merge = " ".join(["craniodrill dataset merge", *(source["dir"] for source in sources),
+                          "--out", str(out if out is not None else data)])
         return " && ".join([command for command in recorded if command] + [merge])
     recorded = index.get("recorded_with")
     if not recorded:
@@ -642,7 +645,7 @@ def _dataset_command(data: Path, what: str) -> str | None:
         flags.append(("--frame-period", recorded["frame_period_s"]))
     else:
         flags.append(("--mode", recorded["mode"]))
-    flags += [("--max-time", recorded["max_time_s"]), ("--out", data)]
+    flags += [("--max-time", recorded["max_time_s"]), ("--out", out if out is not None else data)]
     flags += [("--set", override) for override in recorded.get("overrides", [])]
     return " ".join([f"craniodrill dataset {what}", *(f"{flag} {value}" for flag, value in flags)])
 

@@ -201,7 +201,9 @@ def merge_image_datasets(sources: Sequence[str | Path], out_dir: str | Path) -> 
                            "mask": str(prefix / frame["mask"]),
                            "trial": renumber[frame["trial"]]})
         first_trial += len(trials)
-        merged_from.append({"dir": str(source), "recorded_with": index.get("recorded_with")})
+        # "dir" as given (for the commands that reproduce it), "path" from out_dir.
+        merged_from.append({"dir": str(source), "path": str(prefix),
+                            "recorded_with": index.get("recorded_with")})
     if len(kinds) > 1 or len(sizes) > 1:
         raise ValueError(f"dataset merge: the sources mix kinds {sorted(kinds)} or image "
                          f"sizes {sorted(sizes)}")
