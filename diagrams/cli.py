@@ -459,25 +459,17 @@ def _dataset(args: argparse.Namespace) -> int:
     load_scenario(overrides=args.overrides)  # one-line errors before any process starts
     if args.dataset == "force":
         return _dataset_force(args)
-    if args.dataset == "merge":
-        from craniodrill.diagrams.dataset import merge_image_datasets
-
-        try:
-            index = merge_image_datasets(args.sources, args.out)
-        except ValueError as error:
-            print(f"craniodrill: {error}", file=sys.stderr)
-            return EXIT_USAGE
-        print(json.dumps({"out": str(args.out), "frames": len(index["frames"]),
-                          "counts": index["counts"]}, indent=2))
-        return 0
-    from craniodrill.diagrams.dataset import record_image_dataset
+    from craniodrill.diagrams.dataset import merge_image_datasets, record_image_dataset
 
     try:
-        index = record_image_dataset(
-            args.kind, args.trials, Path(args.out), first_seed=args.first_seed,
-            frame_period_s=args.frame_period, max_time_s=args.max_time, workers=args.workers,
-            overrides=args.overrides,
-        )
+        if args.dataset == "merge":
+            index = merge_image_datasets(args.sources, args.out)
+        else:
+            index = record_image_dataset(
+                args.kind, args.trials, Path(args.out), first_seed=args.first_seed,
+                frame_period_s=args.frame_period, max_time_s=args.max_time,
+                workers=args.workers, overrides=args.overrides,
+            )
     except ValueError as error:
         print(f"craniodrill: {error}", file=sys.stderr)
         return EXIT_USAGE
