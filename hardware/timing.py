@@ -50,8 +50,8 @@ def chain_tick(t: float, chain: Sequence[tuple[str, float, float, str]],
 
 
 class TimingProbe(LeafSystem):
-    """Records the wall times of frame arrivals, image updates, IK ticks and command
-    publishes.
+    """Records the wall times of frame arrivals, image updates and the command publishes
+    (the diagram's steps at each command period, and, with a stream process, its own).
 
     .. pydrake_system::
 
