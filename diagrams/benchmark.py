@@ -28,12 +28,12 @@ Figures (keys of ``benchmark.json``):
   ``HARDWARE_BENCH_S`` over UDP multicast in a network namespace
   (``craniodrill.hardware.loopback``): ``hw_command_period_jitter_ms_p99`` (|interval -
   5 ms| of the ARM8_COMMAND stream), ``hw_camera_to_command_latency_ms_p95`` (a frame's
-  arrival to the first command after the IK solve that first plans from it, through the
-  controller's chain; ``hw_frame_to_estimate_ms_p95``: to the end of the image update
-  that reads it; ``hw_frame_lock``: whether the controller's clock was locked to the
-  frames; see ``craniodrill.hardware.timing``). Both processes share this machine's cores. Measured
-  with the default ``hardware.command_stream: process`` and again
-  (``hw_diagram_stream_*``) with ``diagram``.
+  arrival to the first ARM8_COMMAND that carries the IK's plan from it, through the
+  controller's chain and the command gate; ``hw_frame_to_estimate_ms_p95``: to the end
+  of the image update that reads it; ``hw_frame_lock``: whether the controller's clock
+  was locked to the frames; see ``craniodrill.hardware.timing``). Both processes share
+  this machine's cores. Measured with the default ``hardware.command_stream: process``
+  and again (``hw_diagram_stream_*``) with ``diagram``.
 - ``parallel_*``: the sweep executor's speed-up: the same ``PARALLEL_TRIALS`` seeded
   oracle egg trials of ``PARALLEL_TRIAL_S`` simulated seconds through
   ``ablation.run_trials``' process pool of 1 worker, then of 2

@@ -223,10 +223,11 @@ def add_controller(
     (``hardware.stage_offset_s``). In simulation each extra event time would cost a full
     pass of Drake's dispatch.
     """
-    if not 0.0 <= 4 * stage_offset_s < 1.0 / max(scenario.planner.rate_hz, scenario.ik.rate_hz):
+    fastest_hz = max(scenario.planner.rate_hz, scenario.ik.rate_hz)
+    if not 0.0 <= 4 * stage_offset_s < 1.0 / fastest_hz:
         raise ScenarioError(
             f"hardware.stage_offset_s: 4 stages of {stage_offset_s} s must fit in one "
-            f"planner period (1/{scenario.planner.rate_hz} s) and be >= 0"
+            f"planner or IK period (1/{fastest_hz} s) and be >= 0"
         )
     replace = dict(replace or {})
     unknown = set(replace) - set(BLOCKS)
