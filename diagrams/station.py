@@ -39,7 +39,11 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, Multibody
 from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.controllers import InverseDynamics
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import Demultiplexer, StateInterpolatorWithDiscreteDerivative
+from pydrake.systems.primitives import (
+    Selector,
+    SelectorParams,
+    StateInterpolatorWithDiscreteDerivative,
+)
 
 from craniodrill.diagrams.scenario import Scenario
 from craniodrill.diagrams.workcell import (
@@ -167,9 +171,10 @@ def _make_sim_station(
         gravity.get_output_port_generalized_force(), plant.get_actuation_input_port(arm)
     )
 
-    demux = builder.AddNamedSystem(
-        "arm.state_demux", Demultiplexer([NUM_ARM_JOINTS, NUM_ARM_JOINTS])
-    )
+    # A Selector, not a Demultiplexer: its outputs depend on its input only, where a
+    # Demultiplexer's depend on time too, so that every step of the simulator would
+    # recompute the tool pose (and all else downstream of the measured joints).
+    demux = builder.AddNamedSystem("arm.state_demux", _state_splitter())
     builder.Connect(plant.get_state_output_port(arm), demux.get_input_port())
     builder.ExportOutput(demux.get_output_port(0), "arm.position_measured")
     builder.ExportOutput(demux.get_output_port(1), "arm.velocity_estimated")
@@ -186,6 +191,23 @@ def _make_sim_station(
     station = builder.Build()
     station.set_name("station")
     return station
+
+
+def _state_splitter() -> Selector:
+    """(q, v) of the arm's 16-vector state as two 8-vectors (outputs 0 and 1)."""
+    params = SelectorParams()
+    params.inputs = [SelectorParams.InputPortParams(name="state", size=2 * NUM_ARM_JOINTS)]
+    params.outputs = [
+        SelectorParams.OutputPortParams(
+            name=name,
+            selections=[
+                SelectorParams.OutputSelection(input_port_index=0, input_offset=offset + j)
+                for j in range(NUM_ARM_JOINTS)
+            ],
+        )
+        for name, offset in (("position", 0), ("velocity", NUM_ARM_JOINTS))
+    ]
+    return Selector(params)
 
 
 def station_plant(station: Diagram) -> MultibodyPlant:

@@ -31,6 +31,7 @@ replayed).
 import dataclasses as dc
 import math
 
+import numba
 import numpy as np
 from pydrake.systems.framework import Context, DiscreteValues, LeafSystem
 
@@ -70,13 +71,14 @@ _CHUNK = 1024
 _SPEED_TIME_CONSTANT = 1.0  # s
 
 
+@numba.njit(cache=True, nogil=True)
 def adc_code_value(value: float, bits: int, full_scale: float, clip: bool = True) -> float:
-    """The ADC on one value: round to a step of 2 full_scale / 2^bits (N); clip to the
-    signed range [-full_scale, full_scale - step] when ``clip``."""
+    """The ADC on one value: round to a step of 2 full_scale / 2^bits (N), half to even;
+    clip to the signed range [-full_scale, full_scale - step] when ``clip``."""
     step = 2.0 * full_scale / 2**bits
-    code = round(value / step)  # half to even, as np.round
+    code = np.rint(value / step)
     if clip:
-        code = min(max(code, -(2 ** (bits - 1))), 2 ** (bits - 1) - 1)
+        code = min(max(code, -float(2 ** (bits - 1))), float(2 ** (bits - 1) - 1))
     return code * step
 
 
@@ -110,15 +112,19 @@ class ForceSensorModel:
         self._chunk_index = -1
         self._chunk = np.zeros((_CHUNK, _NORMALS_PER_SAMPLE))
         # Per-sample constants of the recursion, computed once (sample() runs at 128 Hz).
-        self._bias_innovation = config.bias_drift_std * math.sqrt(1.0 - self._bias_decay**2)
-        self._speed_innovation = math.sqrt(1.0 - self._speed_decay**2)
-        self._spindle_hz = config.spindle_rpm / 60.0
-        self._gain_rows = self.gain_matrix.tolist()
-        self._axis_weights = self.vibration_axis_weights.tolist()
-        self._harmonics = [
-            (order + 1.0, float(relative), self.vibration_phases[order].tolist())
-            for order, relative in enumerate(config.vibration_harmonics)
-        ]
+        self._recursion = np.array([
+            self._bias_decay,
+            config.bias_drift_std * math.sqrt(1.0 - self._bias_decay**2),
+            self._speed_decay,
+            math.sqrt(1.0 - self._speed_decay**2),
+            config.spindle_speed_jitter,
+            config.spindle_rpm / 60.0,
+            self.period,
+            config.vibration_amplitude,
+            config.vibration_contact_gain,
+            config.noise_std,
+        ])
+        self._harmonic_relatives = np.asarray(config.vibration_harmonics, dtype=float)
 
     def initial_state(self) -> np.ndarray:
         state = np.zeros(STATE_SIZE)
@@ -137,42 +143,60 @@ class ForceSensorModel:
 
     def sample(self, force_true: np.ndarray, state: np.ndarray) -> np.ndarray:
         """One sample: the new state (its ``FORCE`` part is the measured force, N)."""
-        # Plain floats, not numpy: on 3-vectors each numpy call costs more than the math,
-        # and this runs at 128 Hz. The operations are those of the module docstring.
-        config = self.config
-        force = [float(v) for v in force_true]
-        x = state.tolist()
-        index = int(round(x[SAMPLE_INDEX]))
-        normal = self.normals(index).tolist()
-        bias = [
-            self._bias_decay * x[BIAS.start + axis] + self._bias_innovation * normal[3 + axis]
-            for axis in range(3)
-        ]
-        deviation = self._speed_decay * x[SPEED_DEVIATION] + config.spindle_speed_jitter * (
-            self._speed_innovation * normal[6]
+        x = np.asarray(state, dtype=float)
+        return _sample(
+            np.asarray(force_true, dtype=float), x, self.normals(int(round(x[SAMPLE_INDEX]))),
+            self._recursion, self.gain_matrix, self.vibration_axis_weights,
+            self._harmonic_relatives, self.vibration_phases, self.config.adc_bits,
+            self.config.full_scale, self.config.clip,
         )
-        spindle_hz = self._spindle_hz * (1.0 + deviation)
-        angle = (x[SPINDLE_ANGLE] + 2.0 * math.pi * spindle_hz * self.period) % (2.0 * math.pi)
-        amplitude = config.vibration_amplitude + config.vibration_contact_gain * math.sqrt(
-            sum(f * f for f in force)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample(  # noqa: PLR0913 (the sensor's constants, passed flat for the compiled code)
+    force: np.ndarray,
+    x: np.ndarray,
+    normal: np.ndarray,
+    recursion: np.ndarray,
+    gain: np.ndarray,
+    axis_weights: np.ndarray,
+    relatives: np.ndarray,
+    phases: np.ndarray,
+    adc_bits: int,
+    full_scale: float,
+    clip: bool,
+) -> np.ndarray:
+    """``ForceSensorModel.sample``: the operations of the module docstring on the state
+    ``x`` (STATE_SIZE,) with this sample's normals (7,). ``recursion``: the bias decay and
+    innovation, the speed decay and innovation, the speed jitter, the spindle frequency
+    (Hz), the period (s), the vibration amplitude (N) and contact gain (1)."""
+    bias_decay, bias_innovation, speed_decay, speed_innovation = recursion[:4]
+    jitter, spindle_hz, period, amplitude0, contact_gain, noise_std = recursion[4:10]
+    new = np.empty(STATE_SIZE)
+    for axis in range(3):
+        new[3 + axis] = bias_decay * x[3 + axis] + bias_innovation * normal[3 + axis]
+    deviation = speed_decay * x[SPEED_DEVIATION] + jitter * (speed_innovation * normal[6])
+    angle = (x[SPINDLE_ANGLE] + 2.0 * math.pi * (spindle_hz * (1.0 + deviation)) * period) % (
+        2.0 * math.pi
+    )
+    amplitude = amplitude0 + contact_gain * math.sqrt(
+        force[0] * force[0] + force[1] * force[1] + force[2] * force[2]
+    )
+    for axis in range(3):
+        vibration = 0.0
+        for order in range(relatives.shape[0]):
+            vibration += relatives[order] * math.sin((order + 1.0) * angle + phases[order, axis])
+        measured = (
+            (gain[axis, 0] * force[0] + gain[axis, 1] * force[1] + gain[axis, 2] * force[2])
+            + new[3 + axis]
+            + noise_std * normal[axis]
+            + amplitude * axis_weights[axis] * vibration
         )
-        measured = []
-        for axis in range(3):
-            vibration = 0.0
-            for order, relative, phases in self._harmonics:
-                vibration += relative * math.sin(order * angle + phases[axis])
-            gain_row = self._gain_rows[axis]
-            measured.append(
-                (gain_row[0] * force[0] + gain_row[1] * force[1] + gain_row[2] * force[2])
-                + bias[axis]
-                + config.noise_std * normal[axis]
-                + amplitude * self._axis_weights[axis] * vibration
-            )
-        sampled = [
-            adc_code_value(value, config.adc_bits, config.full_scale, config.clip)
-            for value in measured
-        ]
-        return np.array([*sampled, *bias, angle, deviation, index + 1])
+        new[axis] = adc_code_value(measured, adc_bits, full_scale, clip)
+    new[SPINDLE_ANGLE] = angle
+    new[SPEED_DEVIATION] = deviation
+    new[SAMPLE_INDEX] = x[SAMPLE_INDEX] + 1.0
+    return new
 
 
 class ForceSensor(LeafSystem):

@@ -75,15 +75,19 @@ first copies the one or two blocks under the burr (~64 angular cells each); the
 ``point_completion`` array is shared read only the same way. Copies stay independent
 values (a cloned Context never sees a later write); a copy costs ~3 us. A step in the air
 needs no array operation: a table of the untouched top's maxima per tile of 16 angular cells
-and row range bounds the window (``_tile_range_max``). Measured here (2 shared cores):
-one ``Specimen`` update ~75 us in contact and ~10 us in the air (Drake's input and state
-access included), 85-115 us in contact inside a simulator with Drake's two copies.
+and row range bounds the window (``_tile_range_max``). In contact, one compiled loop
+(numba, ``_window_contact``) visits the window's cells once: ~40 numpy calls on a 14 x 25
+window cost more in call overhead than in arithmetic. Measured in the default oracle egg
+trial (2 shared cores, 2026-12-14): the window step (``_contact``) takes 42 us on average
+over the trial's 128 Hz updates (93 us as numpy calls), a whole ``Specimen`` update 85 us
+(144 us), Drake's input evaluation and two state copies included.
 """
 
 import dataclasses as dc
 import math
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
@@ -395,6 +399,143 @@ class _CowGrid:
         return np.concatenate(self.blocks, axis=2)
 
 
+@numba.njit(cache=True, nogil=True)
+def _window_contact(  # noqa: PLR0913 (the window's numbers, passed flat for the compiled loop)
+    constants: np.ndarray,
+    row_low: int,
+    start: int,
+    fields: np.ndarray,
+    bleeding: np.ndarray,
+    center: tuple[float, float, float],
+    a: float,
+    axis: tuple[float, float, float],
+    vertical_tool: bool,
+    cut_exponent: float,
+    min_radial: float,
+    max_cut: float,
+    wear_step: float,
+    rupture_depth: float,
+    torn_factor: float,
+    membrane_stiffness: float,
+) -> tuple:
+    """The contact of the ball (centre ``center``, radius ``a``) with one window of cells:
+    ``fields`` (3, rows, width) are the window's removed depth, membrane penetration and
+    wear (updated in place), ``constants`` the model's padded per-cell table from row
+    ``row_low`` and column ``start``; ``bleeding`` (rows, width) the stiffness factor, or
+    (0, 0) for none. ``cut_exponent`` = -cut_rate dt / a, ``min_radial`` the smallest
+    cutting radius (m), ``max_cut`` the largest removal (m), ``wear_step`` the abrasion
+    of one step (m).
+
+    Returns (cutting, pressing, removed volume, shell force sums (3), membrane force sums
+    (3), membrane contact area, deepest penetration, interference volume, shell contact
+    area, largest membrane depth in the window, sum and count of the bleeding factor
+    under the ball). Force sums are of (dx, dy, h) times the cell loads; times
+    (1, 1, -1) / a they are the forces along the ball's outward normals.
+    """
+    cx, cy, cz = center
+    ax, ay, az = axis
+    a2 = a * a
+    min_radial2 = min_radial * min_radial
+    rows, width = fields.shape[1], fields.shape[2]
+    has_bleeding = bleeding.shape[0] > 0
+    cutting = pressing = False
+    removed_volume = interference = shell_area = membrane_area = 0.0
+    penetration = depth_max = bleed_sum = 0.0
+    bleed_count = 0
+    sx = sy = sz = mx = my = mz = 0.0
+    for i in range(rows):
+        r = row_low + i
+        for j in range(width):
+            c = start + j
+            dx = constants[0, r, c] - cx
+            dy = constants[1, r, c] - cy
+            rho2 = dx * dx + dy * dy
+            h2 = a2 - rho2
+            if h2 <= 0.0:  # outside the ball's footprint: the fields stay as they are
+                continue
+            h = math.sqrt(h2)  # the ball's half-chord over the cell, m
+            ball_bottom = cz - h
+            bottom = constants[4, r, c]
+            area = constants[6, r, c]
+            removed = fields[0, i, j]
+            delta = constants[3, r, c] - removed - max(ball_bottom, bottom)
+            stiffness = constants[5, r, c]
+            if has_bleeding:
+                stiffness *= bleeding[i, j]
+                bleed_sum += bleeding[i, j]
+                bleed_count += 1
+            if delta > 0.0:
+                cutting = True
+                # Cutting speed ~ distance of the contact point from the tool axis.
+                if vertical_tool:
+                    radial2 = rho2
+                else:
+                    along = ax * dx + ay * dy - az * h
+                    radial2 = a2 - along * along
+                cut = math.expm1(math.sqrt(max(radial2, min_radial2)) * cut_exponent) * delta
+                cut = max(cut, -max_cut)  # minus the cut, m
+                removed -= cut
+                fields[0, i, j] = removed
+                removed_volume -= cut * area
+                load = min(delta, h + h) * area
+                interference += load
+                shell_area += area
+                weight = stiffness * load
+                sx += dx * weight
+                sy += dy * weight
+                sz += h * weight
+            # The membrane only shows where a cell is cut through.
+            e = bottom - ball_bottom
+            if removed >= constants[7, r, c] and e > 0.0:
+                pressing = True
+                fields[1, i, j] = max(fields[1, i, j], e)
+                fields[2, i, j] += wear_step
+                penetration = max(penetration, e)
+                membrane_area += area
+                depth = fields[1, i, j] + fields[2, i, j]
+                factor = torn_factor if depth > rupture_depth else 1.0
+                weight = membrane_stiffness * e * factor * area
+                mx += dx * weight
+                my += dy * weight
+                mz += h * weight
+    if pressing:  # the window's largest membrane depth (cells outside the ball included)
+        for i in range(rows):
+            for j in range(width):
+                depth_max = max(depth_max, fields[1, i, j] + fields[2, i, j])
+    return (cutting, pressing, removed_volume, sx, sy, sz, mx, my, mz, membrane_area,
+            penetration, interference, shell_area, depth_max, bleed_sum, bleed_count)
+
+
+@numba.njit(cache=True, nogil=True)
+def _raise_point_completion(
+    point_completion: np.ndarray,
+    removed: np.ndarray,
+    thickness: np.ndarray,
+    low: int,
+    high: int,
+    column0: int,
+    per_point: int,
+    point: int,
+) -> None:
+    """Raises ``point_completion`` (n,) in place to the groove's completion in a window:
+    window columns ``column0, column0 + per_point, ...`` are circle points ``point, point +
+    1, ...`` (mod n); their completion is the largest ``removed / thickness`` over the
+    groove's window rows ``low..high``, 1 from ``_THROUGH`` on (``_completion`` is monotone
+    in the ratio, and below ``_THROUGH`` < 1 it needs no clipping)."""
+    n = point_completion.shape[0]
+    index = point
+    for j in range(column0, removed.shape[1], per_point):
+        completion = removed[low, j] / thickness[low, j]
+        for i in range(low + 1, high + 1):
+            completion = max(completion, removed[i, j] / thickness[i, j])
+        if completion >= _THROUGH:
+            completion = 1.0
+        index %= n
+        if completion > point_completion[index]:
+            point_completion[index] = completion
+        index += 1
+
+
 FIELD_REMOVED, FIELD_PENETRATION, FIELD_WEAR = range(3)
 
 
@@ -417,6 +558,7 @@ _THROUGH = 1.0 - 1e-9  # completion that counts as cut through (rounding of summ
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 _NO_SUMMARY = (0.0, 0.0, 0.0, 0.0)  # contact summary of a step without contact
+_NO_BLEEDING = np.zeros((0, 0))  # ``_window_contact``'s bleeding factor where none bleeds
 _TILE_CELLS = 16  # angular cells per tile of the air test's height bound (``_top_bound``)
 
 
@@ -683,10 +825,9 @@ class SpecimenModel:
         dt: float,
         st: SpecimenState,
     ) -> Contact | None:
-        """The window computation of ``step`` (kept to few numpy calls: ~40 in contact, a few
-        table look-ups in the air); None: no contact."""
+        """The window computation of ``step`` (one compiled loop over the window's cells in
+        contact, ``_window_contact``; a few table look-ups in the air); None: no contact."""
         a = self.burr_radius
-        a2 = a * a
         cx, cy, cz = center
         ux, uy = cx - self._center_x, cy - self._center_y
         rho_c = math.hypot(ux, uy)
@@ -714,99 +855,49 @@ class SpecimenModel:
         else:
             return None
         rows = slice(row_low, row_high + 1)
-        # One contiguous copy of the window: ufuncs on strided views run 3x slower.
-        window = self._constants[:, rows, start : start + width].copy()
-        window[0] -= cx
-        window[1] -= cy
-        # window: dx, dy, h (filled below), top0, bottom, stiffness, area, through depth,
-        # vertical thickness
-        geometry = window[0:3]  # dx, dy, h: the ball's outward normal times a
-        top0, bottom, stiffness, area, through_depth = window[3:8]
-        squares = window[0:2] * window[0:2]
-        rho2 = squares[0] + squares[1]
-        h2 = a2 - rho2
-        under = h2 > 0.0
-        h = geometry[2]
-        np.sqrt(np.maximum(h2, 0.0, out=h2), out=h)  # ball half-chord over each cell, m
-        ball_bottom = cz - h
         runs = st.grid.pieces(start, width)
-        fields = st.grid.read(rows, runs)
-        removed, penetration_max, wear = fields  # views: in-place updates write ``fields``
-        delta = top0 - removed
-        delta -= np.maximum(ball_bottom, bottom)
-        delta *= under
-        np.maximum(delta, 0.0, out=delta)
+        fields = st.grid.read(rows, runs)  # a copy: written back below if anything changed
+        bleeding = (
+            self._bleeding_factor(
+                self._constants[0, rows, start : start + width],
+                self._constants[1, rows, start : start + width], st,
+            )
+            if st.any_bleeding else _NO_BLEEDING
+        )
         material = self.material
-        cutting = np.count_nonzero(delta) > 0
-        removed_volume = 0.0
-        if cutting:
-            # Cutting speed ~ distance of the contact point from the tool axis.
-            if abs(axis[2]) > 0.999999:
-                radial2 = rho2  # vertical tool: the distance from the axis is horizontal
-            else:
-                along = axis[0] * geometry[0] + axis[1] * geometry[1] - axis[2] * h
-                radial2 = a2 - along * along
-            radial = np.sqrt(np.maximum(radial2, (material.min_cutting_speed * a) ** 2))
-            radial *= -material.cut_rate * dt / a
-            cut = np.expm1(radial, out=radial)
-            cut *= delta  # minus the first order cut, m
-            # Capped and subtracted as a negative number (saves a negation; exact).
-            np.maximum(cut, -(material.max_removal_speed * dt), out=cut)
-            removed -= cut
-            removed_volume = -float(np.vdot(cut, area))
-        # The membrane only shows where a cell is cut through.
-        through = removed >= through_depth
-        pressing = False
-        if np.count_nonzero(through):
-            e = bottom - ball_bottom
-            e *= under
-            e *= through
-            pressing = np.count_nonzero(e > 0.0) > 0
+        (cutting, pressing, removed_volume, sx, sy, sz, mx, my, mz, membrane_area,
+         penetration, interference, shell_area, depth_max, bleed_sum, bleed_count) = (
+            _window_contact(
+                self._constants, row_low, start, fields, bleeding, center, a, axis,
+                abs(axis[2]) > 0.999999,  # vertical tool: the distance from the axis is horizontal
+                -material.cut_rate * dt / a, material.min_cutting_speed * a,
+                material.max_removal_speed * dt, material.membrane_abrasion_rate * dt,
+                material.membrane_rupture_depth, material.membrane_torn_factor,
+                material.membrane_stiffness,
+            )
+        )
         if not cutting and not pressing:
             return None
-        if st.any_bleeding:
-            bleeding = self._bleeding_factor(window[0] + cx, window[1] + cy, st)
-            stiffness = stiffness * bleeding
-            friction_factor = float(np.mean(bleeding[under]))
-        else:
-            friction_factor = 1.0
-        shell_load = np.minimum(delta, h + h)
-        shell_load *= area
-        flat_geometry = geometry.reshape(3, -1)
-        # Sums of (dx, dy, h) times the cell loads; times (1, 1, -1) / a: the outward normal.
+        friction_factor = (bleed_sum / bleed_count if bleed_count else math.nan) if (
+            st.any_bleeding) else 1.0
         inverse_a = self._inverse_radius
-        gx, gy, gz = (flat_geometry @ (stiffness * shell_load).ravel()).tolist()
-        shell = (gx * inverse_a, gy * inverse_a, gz * -inverse_a)
-        membrane = (0.0, 0.0, 0.0)
-        membrane_area = 0.0
-        penetration = 0.0
+        shell = (sx * inverse_a, sy * inverse_a, sz * -inverse_a)
+        membrane = (mx * inverse_a, my * inverse_a, mz * -inverse_a)
         if pressing:
-            np.maximum(e, 0.0, out=e)
-            contact_mask = e > 0.0
-            np.maximum(penetration_max, e, out=penetration_max)
-            wear += contact_mask * (material.membrane_abrasion_rate * dt)
-            depth_now = penetration_max + wear
-            st.max_membrane_depth = max(st.max_membrane_depth, float(depth_now.max()))
-            factor = np.where(
-                depth_now > material.membrane_rupture_depth, material.membrane_torn_factor, 1.0
-            )
-            weight = (material.membrane_stiffness * e) * factor * area
-            gx, gy, gz = (flat_geometry @ weight.ravel()).tolist()
-            membrane = (gx * inverse_a, gy * inverse_a, gz * -inverse_a)
-            membrane_area = float(np.vdot(contact_mask, area))
-            penetration = float(e.max())
+            st.max_membrane_depth = max(st.max_membrane_depth, depth_max)
         normal = [s + m for s, m in zip(shell, membrane, strict=True)]
         friction = self._friction(normal, velocity, axis)
         force = [f + friction_factor * r for f, r in zip(normal, friction, strict=True)]
         st.grid.write(rows, runs, fields)
         if cutting:
-            self._update_points(st, start, row_low, removed, window[8])
+            thickness = self._constants[8, rows, start : start + width]
+            self._update_points(st, start, row_low, fields[FIELD_REMOVED], thickness)
         return Contact(
             force=np.array(force),
             shell_force=np.array(shell),
             membrane_force=np.array(membrane) if pressing else _ZERO3,
-            interference_volume=float(shell_load.sum()),
-            shell_contact_area=float(np.vdot(delta > 0.0, area)),
+            interference_volume=interference,
+            shell_contact_area=shell_area,
             membrane_contact_area=membrane_area,
             membrane_penetration=penetration,
             removed_volume=removed_volume,
@@ -887,21 +978,12 @@ class SpecimenModel:
         column0 = (-start) % per_point  # the window column of the first circle point
         if column0 >= width:
             return
-        groove = slice(low, high + 1)
-        ratio = removed[groove, column0::per_point] / thickness[groove, column0::per_point]
-        # ``_completion`` is monotone in the ratio, so the groove's largest completion is
-        # that of its largest ratio (>= 0; below _THROUGH < 1 it needs no clipping).
-        completion = ratio.max(axis=0)
-        completion[completion >= _THROUGH] = 1.0
         if not st.point_completion.flags.writeable:  # shared with a copy of the state
             st.point_completion = st.point_completion.copy()
         point = (start + column0) // per_point
-        if point + completion.size <= self.n:
-            known = st.point_completion[point : point + completion.size]
-            np.maximum(known, completion, out=known)
-        else:  # the window wraps round phi = pi
-            points = np.arange(point, point + completion.size) % self.n
-            st.point_completion[points] = np.maximum(st.point_completion[points], completion)
+        _raise_point_completion(
+            st.point_completion, removed, thickness, low, high, column0, per_point, point
+        )
         if st.bleeding_active.size:
             starting = ~st.bleeding_active & (
                 st.point_completion[self.bleeding_points] >= self.bleeding_onset

@@ -210,6 +210,89 @@ def test_first_order_removal_on_the_tool_axis(flat_model_factory):
     assert removed[642] / delta > removed[640] / depth
 
 
+def _one_cell_table(top: float, bottom: float, through: float) -> np.ndarray:
+    """The padded constants table of ``_window_contact`` for a window of 1 x 2 cells: cell
+    0 at the origin, cell 1 at x = 1 mm (outside a 0.25 mm ball centred over cell 0)."""
+    table = np.zeros((9, 1, 2))
+    table[0, 0, 1] = 1e-3  # x, m (y = 0)
+    table[3] = top
+    table[4] = bottom
+    table[5] = 2.0e11  # stiffness, N/m^3
+    table[6] = 1e-9  # area, m^2
+    table[7] = through
+    table[8] = top - bottom
+    return table
+
+
+KERNEL_CONSTANTS = dict(  # cut_exponent ... membrane_stiffness of _window_contact
+    cut_exponent=-3.0, min_radial=0.1 * A, max_cut=1e-3, wear_step=2e-8,
+    rupture_depth=4e-5, torn_factor=0.1, membrane_stiffness=1e9,
+)
+
+
+def test_window_contact_on_a_hand_made_cell():
+    """The compiled window loop against its equations, worked by hand on one cell under
+    the ball's lowest point (dx = dy = 0, so h = a) and one cell outside its footprint."""
+    from craniodrill.systems.specimen import _NO_BLEEDING, _window_contact
+
+    k = KERNEL_CONSTANTS
+    top, bottom = 1e-4, 0.0
+    cz = top + A - 2e-6  # the ball's lowest point 2 um into the shell
+    table = _one_cell_table(top, bottom, through=top)
+    fields = np.zeros((3, 1, 2))
+    result = _window_contact(
+        table, 0, 0, fields, _NO_BLEEDING, (0.0, 0.0, cz), A, (0.0, 0.0, -1.0), True,
+        *k.values(),
+    )
+    (cutting, pressing, removed_volume, sx, sy, sz, mx, my, mz, membrane_area,
+     penetration, interference, shell_area, depth_max, _, bleed_count) = result
+    delta = top - (cz - A)  # 2 um of interference
+    # Vertical tool, on its axis: the cutting radius is the floor min_radial.
+    cut = math.expm1(k["min_radial"] * k["cut_exponent"]) * delta  # negative, m
+    assert cutting and not pressing
+    assert fields[0, 0, 0] == pytest.approx(-cut, rel=1e-12)
+    assert np.all(fields[:, 0, 1] == 0.0) and np.all(fields[1:, 0, 0] == 0.0)
+    assert removed_volume == pytest.approx(-cut * 1e-9, rel=1e-12)
+    load = delta * 1e-9  # min(delta, 2 h) * area
+    assert interference == pytest.approx(load, rel=1e-12)
+    assert shell_area == 1e-9
+    assert (sx, sy) == (0.0, 0.0)
+    assert sz == pytest.approx(A * 2.0e11 * load, rel=1e-12)  # h * stiffness * load
+    assert (mx, my, mz, membrane_area, penetration, depth_max, bleed_count) == (0,) * 7
+
+
+def test_window_contact_presses_the_membrane_of_a_cut_through_cell():
+    from craniodrill.systems.specimen import _NO_BLEEDING, _window_contact
+
+    k = KERNEL_CONSTANTS
+    top, bottom = 1e-4, 0.0
+    table = _one_cell_table(top, bottom, through=top)
+    fields = np.zeros((3, 1, 2))
+    fields[0, 0, 0] = top  # cut through: the shell is gone over cell 0
+    e = 3e-6
+    cz = bottom + A - e  # the ball 3 um below the shell's bottom
+    result = _window_contact(
+        table, 0, 0, fields, _NO_BLEEDING, (0.0, 0.0, cz), A, (0.0, 0.0, -1.0), True,
+        *k.values(),
+    )
+    (cutting, pressing, _, _, _, _, _, _, mz, membrane_area, penetration, _, _,
+     depth_max, _, _) = result
+    assert pressing and not cutting  # no shell left above the ball's bottom
+    assert penetration == pytest.approx(e, rel=1e-9)
+    assert fields[1, 0, 0] == pytest.approx(e, rel=1e-9)
+    assert fields[2, 0, 0] == k["wear_step"]
+    assert depth_max == pytest.approx(e + k["wear_step"], rel=1e-9)
+    assert membrane_area == 1e-9
+    assert mz == pytest.approx(A * k["membrane_stiffness"] * e * 1e-9, rel=1e-9)
+    # Past the rupture depth the membrane pushes back with the torn factor.
+    fields[1, 0, 0] = 2 * k["rupture_depth"]
+    torn = _window_contact(
+        table, 0, 0, fields, _NO_BLEEDING, (0.0, 0.0, cz), A, (0.0, 0.0, -1.0), True,
+        *k.values(),
+    )
+    assert torn[8] == pytest.approx(k["torn_factor"] * mz, rel=1e-9)
+
+
 def test_fast_plunge_builds_interference_and_force(flat_model_factory):
     results = []
     for speed, duration in ((50e-6, 1.0), (5e-6, 10.0)):
