@@ -71,7 +71,7 @@ _CHUNK = 1024
 _SPEED_TIME_CONSTANT = 1.0  # s
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def adc_code_value(value: float, bits: int, full_scale: float, clip: bool = True) -> float:
     """The ADC on one value: round to a step of 2 full_scale / 2^bits (N), half to even;
     clip to the signed range [-full_scale, full_scale - step] when ``clip``."""
@@ -144,15 +144,16 @@ class ForceSensorModel:
     def sample(self, force_true: np.ndarray, state: np.ndarray) -> np.ndarray:
         """One sample: the new state (its ``FORCE`` part is the measured force, N)."""
         x = np.asarray(state, dtype=float)
+        index = round(float(x[SAMPLE_INDEX]))  # (a Python float rounds 20x faster than numpy's)
         return _sample(
-            np.asarray(force_true, dtype=float), x, self.normals(int(round(x[SAMPLE_INDEX]))),
+            np.asarray(force_true, dtype=float), x, self.normals(index),
             self._recursion, self.gain_matrix, self.vibration_axis_weights,
             self._harmonic_relatives, self.vibration_phases, self.config.adc_bits,
             self.config.full_scale, self.config.clip,
         )
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _sample(  # noqa: PLR0913 (the sensor's constants, passed flat for the compiled code)
     force: np.ndarray,
     x: np.ndarray,
@@ -170,8 +171,10 @@ def _sample(  # noqa: PLR0913 (the sensor's constants, passed flat for the compi
     ``x`` (STATE_SIZE,) with this sample's normals (7,). ``recursion``: the bias decay and
     innovation, the speed decay and innovation, the speed jitter, the spindle frequency
     (Hz), the period (s), the vibration amplitude (N) and contact gain (1)."""
-    bias_decay, bias_innovation, speed_decay, speed_innovation = recursion[:4]
-    jitter, spindle_hz, period, amplitude0, contact_gain, noise_std = recursion[4:10]
+    bias_decay, bias_innovation = recursion[0], recursion[1]
+    speed_decay, speed_innovation, jitter = recursion[2], recursion[3], recursion[4]
+    spindle_hz, period, amplitude0 = recursion[5], recursion[6], recursion[7]
+    contact_gain, noise_std = recursion[8], recursion[9]
     new = np.empty(STATE_SIZE)
     for axis in range(3):
         new[3 + axis] = bias_decay * x[3 + axis] + bias_innovation * normal[3 + axis]

@@ -399,7 +399,11 @@ class _CowGrid:
         return np.concatenate(self.blocks, axis=2)
 
 
-@numba.njit(cache=True, nogil=True)
+# The compiled loops are cached in systems/__pycache__ (*.nbi, *.nbc) under this module's
+# name: importing this file under another name (by path) leaves entries that the package
+# cannot load (numba issue 7075); deleting those files clears it. error_model="numpy":
+# division by zero gives inf or nan, as in numpy, instead of raising.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _window_contact(  # noqa: PLR0913 (the window's numbers, passed flat for the compiled loop)
     constants: np.ndarray,
     row_low: int,
@@ -506,7 +510,7 @@ def _window_contact(  # noqa: PLR0913 (the window's numbers, passed flat for the
             penetration, interference, shell_area, depth_max, bleed_sum, bleed_count)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _raise_point_completion(
     point_completion: np.ndarray,
     removed: np.ndarray,
