@@ -116,6 +116,18 @@ class _Seen:
     drill: np.ndarray  # (H, W) last drill mask
     rgb: np.ndarray  # (H, W, 3) last frame (for the overlay)
 
+    def __post_init__(self):
+        # Each update makes a new _Seen: its own arrays become read only, so that copies
+        # can share them (the frame is the camera's, which it never writes after handing
+        # it on).
+        for array in (self.bar, self.filtered, self.box, self.completion, self.drill):
+            array.flags.writeable = False
+
+    def __deepcopy__(self, memo: dict) -> _Seen:
+        # Drake copies abstract state twice per update; deep copies of the three image
+        # sized arrays cost ~0.2 ms a frame.
+        return dc.replace(self)
+
 
 class ImageCompletion(LeafSystem):
     """The image network in the loop: frames in, progress bar ``c_image`` out.
