@@ -882,8 +882,8 @@ class SpecimenModel:
         )
         if not cutting and not pressing:
             return None
-        friction_factor = (bleed_sum / bleed_count if bleed_count else math.nan) if (
-            st.any_bleeding) else 1.0
+        # (A contact has cells under the ball, so bleed_count > 0 where anything bleeds.)
+        friction_factor = bleed_sum / bleed_count if st.any_bleeding else 1.0
         inverse_a = self._inverse_radius
         shell = (sx * inverse_a, sy * inverse_a, sz * -inverse_a)
         membrane = (mx * inverse_a, my * inverse_a, mz * -inverse_a)
