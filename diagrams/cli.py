@@ -187,7 +187,8 @@ def _make_parser() -> argparse.ArgumentParser:
                              help="dataset folder (default runs/dataset_image_<kind>)")
     train_image.add_argument("--out", metavar="FILE", default=None,
                              help="checkpoint (default models/image_net_<kind>.pt)")
-    train_image.add_argument("--steps", type=int, default=3000)
+    train_image.add_argument("--steps", type=int, default=8000,
+                             help="optimiser steps (default 8000, as both shipped networks)")
     train_image.add_argument("--seed", type=int, default=0)
     train_image.add_argument("--time-limit", type=float, default=1680.0,
                              help="stop training after this many seconds (default 28 min)")

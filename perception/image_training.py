@@ -340,7 +340,7 @@ def learning_rate_factor(progress: float, warmup_fraction: float) -> float:
 def train_image_net(
     dataset_dir: str | Path,
     out_path: str | Path,
-    steps: int = 3000,
+    steps: int = 8000,
     seed: int = 0,
     batch_size: int = 16,
     time_limit_s: float | None = 1680.0,
