@@ -125,6 +125,9 @@ class ForceSensorModel:
             config.noise_std,
         ])
         self._harmonic_relatives = np.asarray(config.vibration_harmonics, dtype=float)
+        # Compile (or load from numba's cache) now: at the first sample of a real-time run
+        # (the emulator's) a ~1 s compile would stall the sensor's stream.
+        self.sample(np.zeros(3), self.initial_state())
 
     def initial_state(self) -> np.ndarray:
         state = np.zeros(STATE_SIZE)
@@ -143,10 +146,12 @@ class ForceSensorModel:
 
     def sample(self, force_true: np.ndarray, state: np.ndarray) -> np.ndarray:
         """One sample: the new state (its ``FORCE`` part is the measured force, N)."""
-        x = np.asarray(state, dtype=float)
+        # Writable copies (3 and 9 numbers): one compiled variant for every caller (Drake's
+        # state views are read only, which numba compiles separately).
+        x = np.array(state, dtype=float)
         index = round(float(x[SAMPLE_INDEX]))  # (a Python float rounds 20x faster than numpy's)
         return _sample(
-            np.asarray(force_true, dtype=float), x, self.normals(index),
+            np.array(force_true, dtype=float), x, self.normals(index),
             self._recursion, self.gain_matrix, self.vibration_axis_weights,
             self._harmonic_relatives, self.vibration_phases, self.config.adc_bits,
             self.config.full_scale, self.config.clip,

@@ -659,7 +659,26 @@ class SpecimenModel:
         self._inverse_radius = 1.0 / self.burr_radius
         self._groove_low = self.middle_row - self._groove_rows
         self._groove_high = self.middle_row + self._groove_rows
+        # The material's numbers as floats for the compiled loop (a YAML integer would
+        # make numba compile another variant in the middle of a run).
+        self._kernel_material = dc.replace(self.material, **{
+            name: float(getattr(self.material, name)) for name in (
+                "cut_rate", "min_cutting_speed", "max_removal_speed",
+                "membrane_abrasion_rate", "membrane_rupture_depth", "membrane_torn_factor",
+                "membrane_stiffness",
+            )
+        })
         self.state = self.initial_state()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compiles (or loads from numba's cache) the contact loops now, on a scratch state:
+        at the first contact of a real-time run (the emulator's) a ~1 s compile would stall
+        the simulation and make its streams look stale."""
+        scratch = self.initial_state()
+        x = self._center_x + self.circle_radius
+        top = float(self.surface_height(np.array(x), np.array(self._center_y)))
+        self._step([x, self._center_y, top - 1e-6], [0.0, 0.0, -1.0], 1e-3, scratch)
 
     # -- construction ----------------------------------------------------------------------
 
@@ -862,13 +881,13 @@ class SpecimenModel:
         runs = st.grid.pieces(start, width)
         fields = st.grid.read(rows, runs)  # a copy: written back below if anything changed
         bleeding = (
-            self._bleeding_factor(
+            np.ascontiguousarray(self._bleeding_factor(
                 self._constants[0, rows, start : start + width],
                 self._constants[1, rows, start : start + width], st,
-            )
+            ))
             if st.any_bleeding else _NO_BLEEDING
         )
-        material = self.material
+        material = self._kernel_material
         (cutting, pressing, removed_volume, sx, sy, sz, mx, my, mz, membrane_area,
          penetration, interference, shell_area, depth_max, bleed_sum, bleed_count) = (
             _window_contact(
