@@ -395,8 +395,11 @@ class _CowGrid:
                 :, :, start : start + length
             ]
 
-    def full(self) -> np.ndarray:
-        return np.concatenate(self.blocks, axis=2)
+    def full(self, field: int | None = None) -> np.ndarray:
+        """All fields (3, rows, n_angular), or the one ``field`` (rows, n_angular)."""
+        if field is None:
+            return np.concatenate(self.blocks, axis=2)
+        return np.concatenate([block[field] for block in self.blocks], axis=1)
 
 
 # The compiled loops are cached in systems/__pycache__ (*.nbi, *.nbc) under this module's
@@ -1027,7 +1030,7 @@ class SpecimenModel:
     def removed_depth_map(self, state: SpecimenState | None = None) -> np.ndarray:
         """(n_radial, n_angular) removed vertical depth per cell, m."""
         st = self.state if state is None else state
-        return st.grid.full()[FIELD_REMOVED]
+        return st.grid.full(FIELD_REMOVED)
 
     def completion_map(self, state: SpecimenState | None = None) -> np.ndarray:
         """(n_radial, n_angular) completion per cell in [0, 1] (rows: ``radii``, columns:
