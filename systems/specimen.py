@@ -662,15 +662,6 @@ class SpecimenModel:
         self._inverse_radius = 1.0 / self.burr_radius
         self._groove_low = self.middle_row - self._groove_rows
         self._groove_high = self.middle_row + self._groove_rows
-        # The material's numbers as floats for the compiled loop (a YAML integer would
-        # make numba compile another variant in the middle of a run).
-        self._kernel_material = dc.replace(self.material, **{
-            name: float(getattr(self.material, name)) for name in (
-                "cut_rate", "min_cutting_speed", "max_removal_speed",
-                "membrane_abrasion_rate", "membrane_rupture_depth", "membrane_torn_factor",
-                "membrane_stiffness",
-            )
-        })
         self.state = self.initial_state()
         self._warm_up()
 
@@ -890,7 +881,7 @@ class SpecimenModel:
             ))
             if st.any_bleeding else _NO_BLEEDING
         )
-        material = self._kernel_material
+        material = self.material
         (cutting, pressing, removed_volume, sx, sy, sz, mx, my, mz, membrane_area,
          penetration, interference, shell_area, depth_max, bleed_sum, bleed_count) = (
             _window_contact(
@@ -898,8 +889,9 @@ class SpecimenModel:
                 abs(axis[2]) > 0.999999,  # vertical tool: the distance from the axis is horizontal
                 -material.cut_rate * dt / a, material.min_cutting_speed * a,
                 material.max_removal_speed * dt, material.membrane_abrasion_rate * dt,
-                material.membrane_rupture_depth, material.membrane_torn_factor,
-                material.membrane_stiffness,
+                # floats: a YAML integer would make numba compile another variant mid-run
+                float(material.membrane_rupture_depth), float(material.membrane_torn_factor),
+                float(material.membrane_stiffness),
             )
         )
         if not cutting and not pressing:
