@@ -7,9 +7,20 @@ as in the paper's earlier study:
   (160×120 for 640×480: a 4× area reduction, enough for a box that is hundreds of pixels
   wide): a strided conv encoder to 1/16, a DSSD deconvolution module that upsamples the
   1/16 features and multiplies them with a lateral branch of the 1/8 features, then a box
-  head (flattened 1/8 features → FC → normalised box (cx, cy, w, h) through a sigmoid and
-  an objectness logit) and, for co-training only, a dense 1/8 head that predicts which
-  cells are drilled / drill (the paper credits co-training of detection and segmentation).
+  head and, for co-training only, a dense 1/8 head that predicts which cells are drilled /
+  drill (the paper credits co-training of detection and segmentation). The objectness
+  logit comes from flattened 1/8 features through an FC layer. The box comes from one of
+  two heads (``ImageNetConfig.box_head``):
+
+  - ``"global"`` (the default, both shipped networks): the same FC layer also regresses
+    the normalised box (cx, cy, w, h) through a sigmoid.
+  - ``"edges"`` (tried, not better here): every 1/8 cell proposes each of the four box
+    edges as an offset from its own centre (outwards: the left edge at or left of the
+    cell, and so on), with one attention logit per edge; each edge is the softmax-weighted mean of
+    the cells' proposals. The proposals are translation-equivariant, so a cell at the end
+    of a drilled arc places that end from what it sees, to a fraction of a cell. On the
+    mouse recording it scored test mAP 75.3 against 74.2 (box head's boxes) but 74.2
+    against 74.9 on 80 trials neither network saw (README, *Image-based completion*).
 * **map branch**: the full-resolution frame is cropped at the box grown by ``crop_margin``
   (10 % a side, so that a slightly short box still shows the whole drilled area) in whole
   pixels and resized to 128×128 (predicted box at inference, ground truth with jitter
@@ -18,6 +29,9 @@ as in the paper's earlier study:
   features cropped at the same box by ``grid_sample`` (a hand-written RoIAlign, to the
   bottleneck's map_size/8 cells). Output channel 0: completion logit (sigmoid → [0, 1]);
   channel 1: drill confidence logit.
+* **the reported box** is the box of the map's own completion (≥ ``map_box_percent``,
+  outside drill pixels; :func:`box_from_map`), as the annotation defines the true box;
+  the box head's box only places the crop (and is reported when the map is empty).
 
 The input normalisation (per-channel mean / std of the training images) is a buffer of the
 model, so it travels with the state dict. Torch only; no Drake imports.
@@ -36,6 +50,8 @@ from torch import nn
 from craniodrill.perception.annotation import MAP_SIZE, crop_box, paste_box
 from craniodrill.perception.torch_threads import torch_threads
 
+BOX_HEADS = ("edges", "global")
+
 
 @dataclass
 class ImageNetConfig:
@@ -44,9 +60,17 @@ class ImageNetConfig:
     map_size: int = MAP_SIZE  # px, side of the cropped input and of the output map
     detection_width: int = 16  # channels of the first detection stage (then ×2, ×3, ×4)
     map_width: int = 16  # channels of the first map stage (then ×2, ×3)
+    box_channels: int = 8  # channels of the 1/8 features flattened into the box head
     box_hidden: int = 128  # units of the box head's hidden layer
     score_threshold: float = 0.5  # objectness probability above which a box is reported
     crop_margin: float = 0.1  # 1, map-branch crop = box grown by this share of its size a side
+    box_head: str = "global"  # "global": FC regression; "edges": per-cell edge proposals
+    # %, reported box = box of the map's completion ≥ this (0: the box head's box)
+    map_box_percent: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.box_head not in BOX_HEADS:
+            raise ValueError(f"box_head: {self.box_head!r} is not one of {BOX_HEADS}")
 
 
 def conv_bn_relu(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
@@ -116,13 +140,19 @@ class ImageCompletionNet(nn.Module):
         self.stage4 = nn.Sequential(conv_bn_relu(3 * d, 4 * d, 2), conv_bn_relu(4 * d, 4 * d))
         self.deconv = DeconvolutionModule(4 * d, 3 * d, 2 * d)
         cells = -(-config.input_height // 8) * -(-config.input_width // 8)
-        self.box_reduce = conv_bn_relu(2 * d, 8, kernel=1)
-        self.box_head = nn.Sequential(
+        self.box_reduce = conv_bn_relu(2 * d, config.box_channels, kernel=1)
+        global_box = config.box_head == "global"
+        self.box_head = nn.Sequential(  # objectness (and the "global" head's box)
             nn.Flatten(),
-            nn.Linear(8 * cells, config.box_hidden),
+            nn.Linear(config.box_channels * cells, config.box_hidden),
             nn.ReLU(inplace=True),
-            nn.Linear(config.box_hidden, 5),
+            nn.Linear(config.box_hidden, 5 if global_box else 1),
         )
+        if not global_box:
+            # 4 outward edge offsets (softplus, normalised units) + 4 attention logits.
+            self.edge_head = nn.Sequential(conv_bn_relu(2 * d, 2 * d), nn.Conv2d(2 * d, 8, 1))
+            with torch.no_grad():  # start from offsets of 0.15 (softplus⁻¹): boxes, not points
+                self.edge_head[-1].bias[:4].fill_(math.log(math.expm1(0.15)))
         self.dense_head = nn.Conv2d(2 * d, 2, 1)  # co-training: drilled / drill per 1/8 cell
         # Map branch: U-Net on the 128×128 crop (1/2, 1/4, 1/8), RoI features joined at 1/8;
         # the decoder adds projected, upsampled features to the skips (FPN-style: cheaper
@@ -156,8 +186,31 @@ class ImageCompletionNet(nn.Module):
         c3 = self.stage3(self.stage2(self.stage1(x)))
         p3 = self.deconv(self.stage4(c3), c3)
         raw = self.box_head(self.box_reduce(p3))
-        box = box_cxcywh_to_xyxy(torch.sigmoid(raw[:, :4]))
-        return box, raw[:, 4], p3
+        if self.config.box_head == "global":
+            return box_cxcywh_to_xyxy(torch.sigmoid(raw[:, :4])), raw[:, 4], p3
+        return self.edge_box(self.edge_head(p3)), raw[:, 0], p3
+
+    def edge_box(self, edges: torch.Tensor) -> torch.Tensor:
+        """B×8×h×w edge proposals → B×4 normalised xyxy boxes (see the module docstring).
+
+        Cell centres sit at (j + 1/2)·8 / input_width (and so for rows): the 1/8 grid of
+        the downscaled frame, in the frame's normalised coordinates.
+        """
+        batch, _, rows, cols = edges.shape
+        config = self.config
+        u = (torch.arange(cols, dtype=edges.dtype) + 0.5) * 8.0 / config.input_width
+        v = (torch.arange(rows, dtype=edges.dtype) + 0.5) * 8.0 / config.input_height
+        centre = torch.stack(
+            [u.expand(rows, cols), v[:, None].expand(rows, cols)] * 2
+        )  # 4×h×w: x, y, x, y
+        outward = torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=edges.dtype).view(4, 1, 1)
+        proposals = centre + outward * F.softplus(edges[:, :4])
+        weights = torch.softmax(edges[:, 4:].flatten(2), dim=-1)
+        box = (weights * proposals.flatten(2)).sum(-1)
+        # Each edge has its own weights, so order the pairs (a no-op once trained).
+        return torch.cat(
+            [torch.minimum(box[:, :2], box[:, 2:]), torch.maximum(box[:, :2], box[:, 2:])], 1
+        )
 
     def dense(self, p3: torch.Tensor) -> torch.Tensor:
         """Co-training logits (B×2×h/8×w/8): drilled cell, drill cell."""
@@ -275,19 +328,47 @@ def grow_box(box_px: np.ndarray, margin: float) -> np.ndarray:
     return np.array([x1 - dx, y1 - dy, x2 + dx, y2 + dy])
 
 
+def box_from_map(
+    maps: np.ndarray, crop_px: np.ndarray, threshold_percent: float
+) -> np.ndarray | None:
+    """The box (px) of the map's completion ≥ ``threshold_percent`` where it sees no drill.
+
+    The ground-truth box is the box of the smoothed completion's non-zero pixels, so the
+    network's own estimate of it is the box of its own map. The map sees the frame at the
+    full resolution of its crop (the detection branch at a quarter), which places a
+    faint groove's ends better than the box head (mouse mAP +1.5 on 80 fresh trials). Its
+    completion under the drill is not trained (the loss leaves drill pixels out), so
+    those pixels are not counted. None when no pixel qualifies.
+    """
+    size_y, size_x = maps.shape[:2]
+    drilled = (maps[..., 0] >= threshold_percent / 100.0) & (maps[..., 1] < 0.5)
+    cols = np.flatnonzero(drilled.any(axis=0))
+    if cols.size == 0:
+        return None
+    rows = np.flatnonzero(drilled.any(axis=1))
+    x1, y1, x2, y2 = (float(v) for v in crop_px)
+    scale_x, scale_y = (x2 - x1) / size_x, (y2 - y1) / size_y
+    return np.array([
+        x1 + cols[0] * scale_x, y1 + rows[0] * scale_y,
+        x1 + (cols[-1] + 1) * scale_x, y1 + (rows[-1] + 1) * scale_y,
+    ])
+
+
 @dataclass
 class Inference:
     """The network's raw answer for one frame (before the score threshold)."""
 
-    box_px: np.ndarray  # (x1, y1, x2, y2) px, the box head's, clipped to the frame
+    box_px: np.ndarray  # (x1, y1, x2, y2) px: the map's box, else the box head's (clipped)
     score: float  # objectness probability
     maps: np.ndarray  # S×S×2: completion in [0, 1], drill probability, over crop_px
     crop_px: np.ndarray  # whole-pixel box the map branch saw (box head's box + margin)
+    head_box_px: np.ndarray | None = None  # the box head's box (clipped), for diagnosis
 
 
 @torch.inference_mode()
 def infer(model: ImageCompletionNet, rgb_uint8: np.ndarray) -> Inference:
-    """Detection → crop at the box grown by ``crop_margin``, in whole pixels → map."""
+    """Detection → crop at the box grown by ``crop_margin``, in whole pixels → map; the
+    reported box is the map's own (``map_box_percent``) when it has one."""
     if rgb_uint8.ndim != 3 or rgb_uint8.shape[2] != 3 or rgb_uint8.dtype != np.uint8:
         raise ValueError(
             f"expected an H×W×3 uint8 RGB frame, got {rgb_uint8.shape} {rgb_uint8.dtype}"
@@ -302,8 +383,17 @@ def infer(model: ImageCompletionNet, rgb_uint8: np.ndarray) -> Inference:
     crop_norm = torch.from_numpy(crop_px / scale).float()[None]
     logits = model.estimate_map(to_tensor(crop), p3, crop_norm)
     maps = torch.sigmoid(logits[0]).permute(1, 2, 0).numpy()
-    box_px = np.clip(head_box, 0, scale)
-    return Inference(box_px, float(torch.sigmoid(objectness[0])), maps, crop_px)
+    head_box = np.clip(head_box, 0, scale)
+    box_px = None
+    if config.map_box_percent > 0:
+        box_px = box_from_map(maps, crop_px, config.map_box_percent)
+    return Inference(
+        head_box if box_px is None else box_px,
+        float(torch.sigmoid(objectness[0])),
+        maps,
+        crop_px,
+        head_box,
+    )
 
 
 def assemble_prediction(

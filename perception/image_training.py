@@ -515,7 +515,8 @@ def load_image_net(path: str | Path, fuse: bool = False) -> ImageCompletionNet:
     metadata = checkpoint.get("metadata", {})
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not an image-net checkpoint ({CHECKPOINT_FORMAT})")
-    model = ImageCompletionNet(ImageNetConfig(**metadata["net_config"]))
+    # Checkpoints from before ``box_head`` existed carry the global box head.
+    model = ImageCompletionNet(ImageNetConfig(**{"box_head": "global", **metadata["net_config"]}))
     model.load_state_dict(checkpoint["state_dict"])
     model.eval()
     model.metadata = metadata

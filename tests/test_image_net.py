@@ -7,6 +7,7 @@ with completion, and a grey drill with its shaft at the current angle.
 
 import json
 import math
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -28,6 +29,7 @@ from craniodrill.perception.image_net import (
     ImageNetConfig,
     Inference,
     assemble_prediction,
+    box_from_map,
     downscale,
     fuse_for_inference,
     measure_fps,
@@ -192,7 +194,10 @@ def trained(dataset, tmp_path_factory):
 
 def test_network_output_shapes_for_the_default_and_a_small_input():
     assert ImageNetConfig().map_size == MAP_SIZE == 128
-    for config, frame in ((ImageNetConfig(), (480, 640)), (SMALL, (120, 160))):
+    edges = replace(SMALL, box_head="edges")
+    for config, frame in (
+        (ImageNetConfig(), (480, 640)), (SMALL, (120, 160)), (edges, (120, 160))
+    ):
         model = ImageCompletionNet(config).eval()
         small = torch.zeros(2, 3, config.input_height, config.input_width, dtype=torch.uint8)
         size = config.map_size
@@ -219,6 +224,63 @@ def test_default_network_weighs_under_10_mb(tmp_path):
     torch.save({"state_dict": {}}, str(tmp_path / "other.pt"))
     with pytest.raises(ValueError, match="other.pt"):
         load_image_net(tmp_path / "other.pt")
+
+
+def test_edge_head_places_each_edge_from_the_cells_it_attends_to():
+    """Hand-made proposals: each edge attends (almost only) to one cell, whose outward
+    offset is known, so the box is that cell's centre ± the offset."""
+    # 80×60 input: a 10×8 grid of 1/8 cells (the last row half outside the frame)
+    model = ImageCompletionNet(replace(SMALL, box_head="edges"))
+    edges = torch.full((1, 8, 8, 10), -50.0)  # attention logits far below the chosen cells
+    offset = math.log(math.expm1(0.05))  # softplus⁻¹(0.05)
+    chosen = {0: (2, 3), 1: (1, 4), 2: (5, 7), 3: (6, 6)}  # edge → (row, col)
+    for edge, (row, col) in chosen.items():
+        edges[0, edge, row, col] = offset
+        edges[0, 4 + edge, row, col] = 50.0
+    box = model.edge_box(edges)[0].detach().numpy()
+    centre_x = lambda col: (col + 0.5) * 8 / 80  # noqa: E731
+    centre_y = lambda row: (row + 0.5) * 8 / 60  # noqa: E731
+    expected = [
+        centre_x(3) - 0.05,  # x1: left of its cell
+        centre_y(1) - 0.05,  # y1: above
+        centre_x(7) + 0.05,  # x2: right
+        centre_y(6) + 0.05,  # y2: below
+    ]
+    np.testing.assert_allclose(box, expected, atol=1e-6)
+    # Equal attention everywhere: each edge is the mean of all proposals.
+    uniform = model.edge_box(torch.zeros(1, 8, 8, 10))[0].detach().numpy()
+    spread = math.log(2.0)  # softplus(0)
+    mean_x = np.mean([centre_x(c) for c in range(10)])
+    mean_y = np.mean([centre_y(r) for r in range(8)])
+    np.testing.assert_allclose(
+        uniform, [mean_x - spread, mean_y - spread, mean_x + spread, mean_y + spread], atol=1e-6
+    )
+
+
+def test_box_head_is_checked_and_old_checkpoints_load_with_the_global_head(tmp_path):
+    with pytest.raises(ValueError, match="box_head"):
+        ImageNetConfig(box_head="anchors")
+    old = ImageCompletionNet(ImageNetConfig(box_head="global"))
+    net_config = {k: v for k, v in asdict(old.config).items() if k != "box_head"}
+    save_checkpoint(old, tmp_path / "old.pt",
+                    {"format": "craniodrill.image_net/1", "net_config": net_config})
+    loaded = load_image_net(tmp_path / "old.pt")
+    assert loaded.config.box_head == "global" and not hasattr(loaded, "edge_head")
+    small = torch.randint(0, 256, (1, 3, 120, 160), dtype=torch.uint8)
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded.detect(small)[0], old.eval().detect(small)[0])
+
+
+def test_box_from_map_is_the_box_of_the_maps_completion_outside_the_drill():
+    maps = np.zeros((8, 8, 2), np.float32)
+    maps[2:5, 1:4, 0] = 0.5  # a drilled patch: rows 2-4, cols 1-3
+    maps[6, 6, 0] = 0.01  # below 2 %: not drilled
+    maps[0, 7, 0] = 0.9
+    maps[0, 7, 1] = 0.8  # under the drill: not counted
+    crop_px = np.array([100.0, 40.0, 180.0, 80.0])  # 10 px per map column, 5 per row
+    box = box_from_map(maps, crop_px, threshold_percent=2.0)
+    np.testing.assert_allclose(box, [110.0, 50.0, 140.0, 65.0])
+    assert box_from_map(maps, crop_px, threshold_percent=95.0) is None
 
 
 def test_roi_align_samples_like_crop_box():
