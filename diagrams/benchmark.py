@@ -311,16 +311,20 @@ def _model_card_figures(models_dir: Path) -> list[dict]:
         path = models_dir / f"image_net_{kind}.json"
         if path.is_file():
             card = json.loads(path.read_text())
-            metrics = card.get("val_metrics", {})
-            source = f"{path.name} (val split): " + " && ".join(card.get("reproduce", []))
+            # The test split's figures (`evaluate image` writes them) when the card has them,
+            # else the validation split's from training.
+            split = "test" if card.get("image_eval") else "val"
+            metrics = card.get("image_eval") or card.get("val_metrics") or {}
+            source = f"{path.name} ({split} split): " + " && ".join(card.get("reproduce", []))
+            target_note = "" if split == "test" else " (on the test set)"
             if metrics.get("map") is not None:
-                rows.append({"figure": f"image_net_{kind}_val_map", "value": metrics["map"],
-                             "target": ">= 78 (on the test set)", "met": metrics["map"] >= 78,
+                rows.append({"figure": f"image_net_{kind}_{split}_map", "value": metrics["map"],
+                             "target": f">= 78{target_note}", "met": metrics["map"] >= 78,
                              "issue": 4, "source": source})
             original = metrics.get("mape", {}).get("original")
             if original is not None:
-                rows.append({"figure": f"image_net_{kind}_val_mape_percent", "value": original,
-                             "target": f"<= {mape:.0f} (on the test set)",
+                rows.append({"figure": f"image_net_{kind}_{split}_mape_percent",
+                             "value": original, "target": f"<= {mape:.0f}{target_note}",
                              "met": original <= mape, "issue": 4, "source": source})
     return rows
 

@@ -301,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return publisher_main(argv[1:])
     args = _make_parser().parse_args(argv)
+    args.argv = argv  # the command as given, for the model cards' reproduce lines
     try:
         return _COMMANDS[args.command](args)
     except ScenarioError as error:
@@ -533,14 +534,16 @@ def _no_dataset(data: Path, network: str, kind: str) -> bool:
     return True
 
 
-def _update_model_card(weights: Path, updates: dict, command_prefix: str) -> None:
+def _update_model_card(
+    weights: Path, updates: dict, command_prefix: str, argv: list[str]
+) -> None:
     """Merges ``updates`` into the model card beside ``weights`` (if there is one) and
-    replaces its ``reproduce`` line starting with ``command_prefix`` by this command."""
+    replaces its ``reproduce`` line starting with ``command_prefix`` by ``craniodrill argv``."""
     card = weights.with_suffix(".json")
     if not card.is_file():
         return
     content = {**json.loads(card.read_text()), **updates}
-    command = " ".join(["craniodrill", *sys.argv[1:]])
+    command = " ".join(["craniodrill", *argv])
     content["reproduce"] = [c for c in content.get("reproduce", [])
                             if not c.startswith(command_prefix)] + [command]
     card.write_text(json.dumps(content, indent=1, default=str) + "\n")
@@ -687,7 +690,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f"craniodrill: {error}", file=sys.stderr)
             return EXIT_USAGE
-        _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate")
+        _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate",
+                           args.argv)
         print(json.dumps({"weights": str(weights), **table}, indent=1))
         return 0
     if _report_missing(data / "index.json", weights):
@@ -696,7 +700,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     table = calibrate_checkpoint(weights, data)
     # Keep the model card in step with the checkpoint.
-    _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate")
+    _update_model_card(weights, {"bar_calibration": table}, "craniodrill calibrate",
+                           args.argv)
     print(json.dumps({"weights": str(weights), **table}, indent=1))
     return 0
 
@@ -716,6 +721,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     result = {"kind": args.kind, **evaluate(model, data, split=args.split, progress=True),
               "weights": str(weights), "dataset": str(data), "split": args.split,
               "note": "simulated: held-out frames of the project's specimen and camera models"}
+    # The test figures of the weights' own recording go into the model card, where the
+    # benchmark's table reads them (an evaluation on another recording does not).
+    from craniodrill.perception.image_training import dataset_hash
+
+    if args.split == "test" and dataset_hash(data) == model.metadata.get("dataset_hash"):
+        _update_model_card(weights, {"image_eval": {key: result[key] for key in (
+            "mape", "mape_drilled_ring", "map", "ap50", "ap75", "fps", "n_frames")}},
+            "craniodrill evaluate image", args.argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "image_eval.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -756,7 +769,7 @@ def _evaluate_force(args: argparse.Namespace) -> int:
             "force_eval": {key: result[key] for key in
                            ("acc_at_0", "a", "b", "n_windows", "lstm_ms_median", "split",
                             "over_read_percent")},
-        }, "craniodrill evaluate force")
+        }, "craniodrill evaluate force", args.argv)
     else:
         print(f"craniodrill: note: {weights}: trained on another dataset than "
               f"{', '.join(str(folder) for folder in data)}; its acc_fit (fusion's w2) is "

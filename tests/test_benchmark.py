@@ -36,6 +36,16 @@ def test_gather_figures_reads_the_model_cards(tmp_path):
     assert rows["image_net_mouse_val_map"]["met"] is True
     assert rows["image_net_mouse_val_mape_percent"]["met"] is False  # <= 24
     assert rows["image_net_mouse_val_mape_percent"]["source"].endswith("a && b")
+    # Once `evaluate image` has written the test split's figures, those are the rows.
+    (tmp_path / "image_net_mouse.json").write_text(json.dumps(
+        {"val_metrics": {"map": 78.5, "mape": {"original": 25.0}},
+         "image_eval": {"map": 77.9, "mape": {"original": 2.5}}, "reproduce": ["a"]}))
+    rows = {row["figure"]: row for row in gather_figures({}, tmp_path)}
+    assert "image_net_mouse_val_map" not in rows
+    assert rows["image_net_mouse_test_map"]["value"] == 77.9
+    assert rows["image_net_mouse_test_map"]["met"] is False
+    assert rows["image_net_mouse_test_mape_percent"]["met"] is True
+    assert rows["image_net_mouse_test_map"]["source"] == "image_net_mouse.json (test split): a"
 
 
 def test_figures_table_has_a_row_a_figure_and_the_machine():

@@ -428,6 +428,31 @@ def test_evaluate_reports_mape_per_blur_map_and_fps(trained, dataset):
     assert len(read_index(dataset)["frames"]) == 20
 
 
+def test_evaluate_image_writes_the_test_figures_into_the_card_of_its_own_weights(
+    trained, dataset, tmp_path
+):
+    import shutil
+
+    from craniodrill.diagrams.cli import main
+
+    weights = tmp_path / "image_net_egg.pt"
+    shutil.copy(trained[0], weights)
+    card = weights.with_suffix(".json")
+    card.write_text(json.dumps({"reproduce": ["craniodrill train image --kind egg"]}))
+    other = make_dataset(tmp_path / "other", seed=7)  # another recording: the card stays
+    assert main(["evaluate", "image", "--kind", "egg", "--data", str(other), "--weights",
+                 str(weights), "--out", str(tmp_path / "e_other")]) == 0
+    assert "image_eval" not in json.loads(card.read_text())
+    assert main(["evaluate", "image", "--kind", "egg", "--data", str(dataset), "--weights",
+                 str(weights), "--out", str(tmp_path / "e_own")]) == 0
+    written = json.loads(card.read_text())
+    evaluation = json.loads((tmp_path / "e_own" / "image_eval.json").read_text())
+    assert written["image_eval"]["map"] == evaluation["map"]
+    assert written["image_eval"]["mape"] == evaluation["mape"]
+    assert written["reproduce"][0] == "craniodrill train image --kind egg"
+    assert written["reproduce"][1].startswith("craniodrill evaluate image --kind egg --data")
+
+
 def test_fps_measurement_restores_the_thread_count():
     before = torch.get_num_threads()
     timing = measure_fps(
