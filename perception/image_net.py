@@ -16,11 +16,12 @@ as in the paper's earlier study:
     the normalised box (cx, cy, w, h) through a sigmoid.
   - ``"edges"`` (tried, not better here): every 1/8 cell proposes each of the four box
     edges as an offset from its own centre (outwards: the left edge at or left of the
-    cell, and so on), with one attention logit per edge; each edge is the softmax-weighted mean of
-    the cells' proposals. The proposals are translation-equivariant, so a cell at the end
-    of a drilled arc places that end from what it sees, to a fraction of a cell. On the
-    mouse recording it scored test mAP 75.3 against 74.2 (box head's boxes) but 74.2
-    against 74.9 on 80 trials neither network saw (README, *Image-based completion*).
+    cell, and so on), with one attention logit per edge; each edge is the
+    softmax-weighted mean of the cells' proposals. The proposals are
+    translation-equivariant, so a cell at the end of a drilled arc places that end from
+    what it sees, to a fraction of a cell. On the mouse recording it scored test mAP
+    75.3 against 74.2 (box head's boxes) but 74.2 against 74.9 on 80 trials neither
+    network saw (README, *Image-based completion*).
 * **map branch**: the full-resolution frame is cropped at the box grown by ``crop_margin``
   (10 % a side, so that a slightly short box still shows the whole drilled area) in whole
   pixels and resized to 128×128 (predicted box at inference, ground truth with jitter
@@ -47,7 +48,12 @@ import torch
 import torch.nn.functional as F  # noqa: N812  (the usual torch idiom)
 from torch import nn
 
-from craniodrill.perception.annotation import MAP_SIZE, crop_box, paste_box
+from craniodrill.perception.annotation import (
+    MAP_SIZE,
+    box_from_completion,
+    crop_box,
+    paste_box,
+)
 from craniodrill.perception.torch_threads import torch_threads
 
 BOX_HEADS = ("edges", "global")
@@ -196,7 +202,7 @@ class ImageCompletionNet(nn.Module):
         Cell centres sit at (j + 1/2)·8 / input_width (and so for rows): the 1/8 grid of
         the downscaled frame, in the frame's normalised coordinates.
         """
-        batch, _, rows, cols = edges.shape
+        rows, cols = edges.shape[-2:]
         config = self.config
         u = (torch.arange(cols, dtype=edges.dtype) + 0.5) * 8.0 / config.input_width
         v = (torch.arange(rows, dtype=edges.dtype) + 0.5) * 8.0 / config.input_height
@@ -340,18 +346,14 @@ def box_from_map(
     completion under the drill is not trained (the loss leaves drill pixels out), so
     those pixels are not counted. None when no pixel qualifies.
     """
-    size_y, size_x = maps.shape[:2]
-    drilled = (maps[..., 0] >= threshold_percent / 100.0) & (maps[..., 1] < 0.5)
-    cols = np.flatnonzero(drilled.any(axis=0))
-    if cols.size == 0:
+    completion_percent = np.where(maps[..., 1] < 0.5, 100.0 * maps[..., 0], 0.0)
+    box = box_from_completion(completion_percent, threshold_percent)  # map pixels
+    if box is None:
         return None
-    rows = np.flatnonzero(drilled.any(axis=1))
+    size_y, size_x = maps.shape[:2]
     x1, y1, x2, y2 = (float(v) for v in crop_px)
-    scale_x, scale_y = (x2 - x1) / size_x, (y2 - y1) / size_y
-    return np.array([
-        x1 + cols[0] * scale_x, y1 + rows[0] * scale_y,
-        x1 + (cols[-1] + 1) * scale_x, y1 + (rows[-1] + 1) * scale_y,
-    ])
+    scale = np.array([(x2 - x1) / size_x, (y2 - y1) / size_y] * 2)
+    return np.array([x1, y1, x1, y1]) + scale * np.asarray(box, dtype=np.float64)
 
 
 @dataclass
