@@ -192,6 +192,11 @@ def _make_parser() -> argparse.ArgumentParser:
     train_image.add_argument("--seed", type=int, default=0)
     train_image.add_argument("--time-limit", type=float, default=1680.0,
                              help="stop training after this many seconds (default 28 min)")
+    train_image.add_argument("--set", dest="overrides", metavar="SECTION.KEY=VALUE",
+                             action="append", default=[],
+                             help="override one key of the network (net.), annotation "
+                             "(annotation.) or training (train.) configuration, e.g. "
+                             "--set net.crop_margin=0.2 (repeatable; stored in the checkpoint)")
 
     train_force = train_kinds.add_parser("force", help="the force LSTM (320x7 -> 80)")
     _add_force_lstm_arguments(train_force, weights_flag="--out")
@@ -555,10 +560,17 @@ def _train(args: argparse.Namespace) -> int:
     data, out = _network_paths(args, "image", args.out)
     if _no_dataset(data, "image", args.kind):
         return EXIT_USAGE
-    from craniodrill.perception.image_training import train_image_net
+    from craniodrill.perception.image_training import apply_config_overrides, train_image_net
 
+    try:
+        net_config, annotation_config, train_config = apply_config_overrides(args.overrides)
+    except ValueError as error:
+        print(f"craniodrill: {error}", file=sys.stderr)
+        return EXIT_USAGE
     metadata = train_image_net(data, out, steps=args.steps, seed=args.seed,
-                               time_limit_s=args.time_limit)
+                               time_limit_s=args.time_limit, net_config=net_config,
+                               annotation_config=annotation_config, train_config=train_config)
+    metadata["command_line"] = [sys.argv[0], *args.argv]  # as given, also in-process
     from craniodrill.perception.image_training import calibrate_checkpoint
 
     metadata["bar_calibration"] = calibrate_checkpoint(out, data)

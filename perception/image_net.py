@@ -29,7 +29,12 @@ as in the paper's earlier study:
   both times), run through a small U-Net whose bottleneck also receives the detection
   features cropped at the same box by ``grid_sample`` (a hand-written RoIAlign, to the
   bottleneck's map_size/8 cells). Output channel 0: completion logit (sigmoid → [0, 1]);
-  channel 1: drill confidence logit.
+  channel 1: drill confidence logit. At inference the crop also covers the 1/8 cells that
+  the co-training dense head reads as drilled (``crop_dense_threshold``, 0.5): the box
+  head often cuts a partial arc short at its faint end, and a crop that misses the end
+  cannot show it to the map (mouse mAP +0.8 val, +1.2 test; egg +2.4 val, +1.2 test;
+  -0.2 on 80 unseen mouse trials). ``crop_square`` (train and infer on the grown box's
+  enclosing square) is an option, tried and not better.
 * **the reported box** is the box of the map's own completion (≥ ``map_box_percent``,
   outside drill pixels; :func:`box_from_map`), as the annotation defines the true box;
   the box head's box only places the crop (and is reported when the map is empty).
@@ -70,6 +75,14 @@ class ImageNetConfig:
     box_hidden: int = 128  # units of the box head's hidden layer
     score_threshold: float = 0.5  # objectness probability above which a box is reported
     crop_margin: float = 0.1  # 1, map-branch crop = box grown by this share of its size a side
+    # the crop is the grown box's enclosing square (kept in the frame): isotropic maps, and
+    # a slightly short side of an arc's elongated box still shows the arc's faint ends
+    crop_square: bool = False
+    # the crop also covers the 1/8 cells that the co-training dense head reads as drilled
+    # with at least this probability (0: the box head's box alone), so that the map sees
+    # the faint ends of an arc that the box head cut short; inference only, so checkpoints
+    # from before it existed take it too
+    crop_dense_threshold: float = 0.5
     box_head: str = "global"  # "global": FC regression; "edges": per-cell edge proposals
     # %, reported box = box of the map's completion ≥ this (0: the box head's box)
     map_box_percent: float = 2.0
@@ -274,7 +287,7 @@ def fuse_for_inference(model: ImageCompletionNet) -> ImageCompletionNet:
 class Prediction:
     """One frame's deployed output (full-frame maps, for the image_completion block).
 
-    The map covers the box grown by ``crop_margin`` (10 % a side); with no detection
+    The map covers ``crop_px`` (:func:`infer`); with no detection
     (score below ``score_threshold``) both maps are empty and ``box_px`` is None.
     """
 
@@ -334,6 +347,37 @@ def grow_box(box_px: np.ndarray, margin: float) -> np.ndarray:
     return np.array([x1 - dx, y1 - dy, x2 + dx, y2 + dy])
 
 
+def dense_cells_box(dense_logits: torch.Tensor, threshold: float) -> np.ndarray | None:
+    """Normalised xyxy box of the 1/8 cells whose drilled probability is ≥ ``threshold``
+    (channel 0 of one frame's dense logits, 2×h×w); None when no cell is."""
+    cells = torch.sigmoid(dense_logits[0]).numpy() >= threshold
+    rows, cols = np.nonzero(cells.any(1))[0], np.nonzero(cells.any(0))[0]
+    if rows.size == 0:
+        return None
+    h, w = cells.shape
+    return np.array([cols[0] / w, rows[0] / h, (cols[-1] + 1) / w, (rows[-1] + 1) / h])
+
+
+def crop_region(
+    box_px: np.ndarray, config: ImageNetConfig, frame_size: tuple[int, int]
+) -> np.ndarray:
+    """The map branch's crop (px, not yet snapped) for a box: grown by ``crop_margin``; with
+    ``crop_square`` its enclosing square, shifted (not cut) to lie in the frame when it fits.
+    """
+    grown = grow_box(box_px, config.crop_margin)
+    if not config.crop_square:
+        return grown
+    width, height = frame_size
+    x1, y1, x2, y2 = grown
+    side = max(x2 - x1, y2 - y1)
+    centre = np.array([(x1 + x2) / 2, (y1 + y2) / 2])
+    low = centre - side / 2
+    for axis, extent in enumerate((width, height)):
+        if side <= extent:  # shift into the frame; a larger square is cut by the snap
+            low[axis] = min(max(low[axis], 0.0), extent - side)
+    return np.array([low[0], low[1], low[0] + side, low[1] + side])
+
+
 def box_from_map(
     maps: np.ndarray, crop_px: np.ndarray, threshold_percent: float
 ) -> np.ndarray | None:
@@ -363,14 +407,15 @@ class Inference:
     box_px: np.ndarray  # (x1, y1, x2, y2) px: the map's box, else the box head's (clipped)
     score: float  # objectness probability
     maps: np.ndarray  # S×S×2: completion in [0, 1], drill probability, over crop_px
-    crop_px: np.ndarray  # whole-pixel box the map branch saw (box head's box + margin)
+    crop_px: np.ndarray  # whole-pixel box the map saw (box head's box ∪ dense cells + margin)
     head_box_px: np.ndarray | None = None  # the box head's box (clipped), for diagnosis
 
 
 @torch.inference_mode()
 def infer(model: ImageCompletionNet, rgb_uint8: np.ndarray) -> Inference:
-    """Detection → crop at the box grown by ``crop_margin``, in whole pixels → map; the
-    reported box is the map's own (``map_box_percent``) when it has one."""
+    """Detection → crop at the box head's box ∪ the dense head's drilled cells, grown by
+    ``crop_margin`` (:func:`crop_region`), in whole pixels → map; the reported box is the
+    map's own (``map_box_percent``) when it has one."""
     if rgb_uint8.ndim != 3 or rgb_uint8.shape[2] != 3 or rgb_uint8.dtype != np.uint8:
         raise ValueError(
             f"expected an H×W×3 uint8 RGB frame, got {rgb_uint8.shape} {rgb_uint8.dtype}"
@@ -380,7 +425,14 @@ def infer(model: ImageCompletionNet, rgb_uint8: np.ndarray) -> Inference:
     scale = np.array([width, height, width, height], dtype=np.float64)
     box, objectness, p3 = model.detect(to_tensor(downscale(rgb_uint8, config)))
     head_box = box[0].numpy().astype(np.float64) * scale
-    crop_px = snap_box_px(grow_box(head_box, config.crop_margin), width, height)
+    crop_around = head_box
+    if config.crop_dense_threshold > 0:
+        cells = dense_cells_box(model.dense(p3)[0], config.crop_dense_threshold)
+        if cells is not None:
+            cells = cells * scale
+            crop_around = np.concatenate([np.minimum(head_box[:2], cells[:2]),
+                                          np.maximum(head_box[2:], cells[2:])])
+    crop_px = snap_box_px(crop_region(crop_around, config, (width, height)), width, height)
     crop = crop_box(rgb_uint8, tuple(crop_px), config.map_size)
     crop_norm = torch.from_numpy(crop_px / scale).float()[None]
     logits = model.estimate_map(to_tensor(crop), p3, crop_norm)

@@ -30,6 +30,7 @@ import math
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -51,8 +52,8 @@ from craniodrill.perception.annotation import (
 from craniodrill.perception.image_net import (
     ImageCompletionNet,
     ImageNetConfig,
+    crop_region,
     downscale,
-    grow_box,
     snap_box_px,
 )
 
@@ -79,6 +80,64 @@ class ImageTrainingConfig:
     threads: int = 1  # torch threads of the optimisation (the second core augments)
     workers: int = 1  # DataLoader worker processes (0: augment in the training process)
     fps_threads: int = 2  # torch threads of the FPS measurement on the val split
+
+
+CONFIG_SECTIONS = ("net", "annotation", "train")  # the prefixes of `train image --set`
+
+
+def apply_config_overrides(
+    overrides: Sequence[str],
+    net_config: ImageNetConfig | None = None,
+    annotation_config: AnnotationConfig | None = None,
+    train_config: ImageTrainingConfig | None = None,
+) -> tuple[ImageNetConfig, AnnotationConfig, ImageTrainingConfig]:
+    """The three configurations with ``SECTION.KEY=VALUE`` overrides applied.
+
+    SECTION is ``net`` (:class:`ImageNetConfig`), ``annotation`` (:class:`AnnotationConfig`)
+    or ``train`` (:class:`ImageTrainingConfig`); VALUE is read as YAML and must have the
+    field's type (an int is accepted for a float). A bad override raises ValueError naming
+    it. The configurations are stored in the checkpoint, so the override travels with it.
+    """
+    import dataclasses
+
+    import yaml
+
+    configs = {
+        "net": net_config or ImageNetConfig(),
+        "annotation": annotation_config or AnnotationConfig(),
+        "train": train_config or ImageTrainingConfig(),
+    }
+    for override in overrides:
+        key, sep, text = override.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if not sep or not dot or section not in configs:
+            raise ValueError(
+                f"--set {override!r}: expected SECTION.KEY=VALUE with SECTION one of "
+                f"{', '.join(CONFIG_SECTIONS)}"
+            )
+        config = configs[section]
+        fields = {f.name: f for f in dataclasses.fields(config)}
+        if field not in fields:
+            raise ValueError(
+                f"--set {key}: {type(config).__name__} has no key '{field}' "
+                f"(keys: {', '.join(fields)})"
+            )
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ValueError(f"--set {key}: {text!r} is not a YAML value") from None
+        default = getattr(config, field)
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(default):
+            raise ValueError(
+                f"--set {key}: expected {type(default).__name__}, got {text!r}"
+            )
+        try:
+            configs[section] = dataclasses.replace(config, **{field: value})
+        except ValueError as error:  # the dataclass's own check, e.g. an unknown box_head
+            raise ValueError(f"--set {key}: {error}") from None
+    return configs["net"], configs["annotation"], configs["train"]
 
 
 def dataset_hash(dataset_dir: str | Path) -> str:
@@ -196,8 +255,7 @@ def make_sample(
     else:
         has_box = 1.0
         box_norm = np.asarray(box, dtype=np.float64) / scale
-        crop_px = np.asarray(box, dtype=np.float64)
-        crop_px = grow_box(crop_px, net_config.crop_margin)
+        crop_px = crop_region(np.asarray(box, dtype=np.float64), net_config, (width, height))
         if rng is not None:
             crop_px = jitter_box(crop_px, rng, train_config.box_jitter, (width, height))
         crop_px = snap_box_px(crop_px, width, height)  # whole pixels in the frame, as deployed

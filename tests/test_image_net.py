@@ -30,8 +30,11 @@ from craniodrill.perception.image_net import (
     Inference,
     assemble_prediction,
     box_from_map,
+    crop_region,
+    dense_cells_box,
     downscale,
     fuse_for_inference,
+    infer,
     measure_fps,
     parameter_bytes,
     predict,
@@ -41,6 +44,7 @@ from craniodrill.perception.image_net import (
 from craniodrill.perception.image_training import (
     FrameCache,
     ImageTrainingConfig,
+    apply_config_overrides,
     dataset_hash,
     load_image_net,
     make_sample,
@@ -271,6 +275,26 @@ def test_box_head_is_checked_and_old_checkpoints_load_with_the_global_head(tmp_p
         torch.testing.assert_close(loaded.detect(small)[0], old.eval().detect(small)[0])
 
 
+def test_square_crop_encloses_the_grown_box_and_is_shifted_into_the_frame():
+    square = replace(ImageNetConfig(), crop_square=True)
+    frame = (640, 480)
+    # 60 x 120 grown by 10 % a side -> 72 x 144 -> the 144 px square about its centre.
+    np.testing.assert_allclose(
+        crop_region(np.array([100.0, 100, 160, 220]), square, frame), [58, 88, 202, 232]
+    )
+    np.testing.assert_allclose(  # without crop_square: the grown box itself
+        crop_region(np.array([100.0, 100, 160, 220]), ImageNetConfig(), frame),
+        [94, 88, 166, 232],
+    )
+    edge = replace(square, crop_margin=0.0)
+    np.testing.assert_allclose(  # at the left edge: shifted right, still 200 px square
+        crop_region(np.array([0.0, 0, 40, 200]), edge, frame), [0, 0, 200, 200]
+    )
+    np.testing.assert_allclose(  # taller than the frame can hold: only x is shifted
+        crop_region(np.array([10.0, 0, 60, 600]), edge, frame), [0, 0, 600, 600]
+    )
+
+
 def test_box_from_map_is_the_box_of_the_maps_completion_outside_the_drill():
     maps = np.zeros((8, 8, 2), np.float32)
     maps[2:5, 1:4, 0] = 0.5  # a drilled patch: rows 2-4, cols 1-3
@@ -281,6 +305,27 @@ def test_box_from_map_is_the_box_of_the_maps_completion_outside_the_drill():
     box = box_from_map(maps, crop_px, threshold_percent=2.0)
     np.testing.assert_allclose(box, [110.0, 50.0, 140.0, 65.0])
     assert box_from_map(maps, crop_px, threshold_percent=95.0) is None
+
+
+def test_dense_cells_box_and_the_crop_that_covers_them():
+    logits = torch.full((2, 15, 20), -5.0)
+    logits[0, 3:6, 12:15] = 5.0  # drilled cells: rows 3-5, cols 12-14 of a 20 x 15 grid
+    logits[1, 0, 0] = 5.0  # a drill cell is not a drilled one
+    np.testing.assert_allclose(dense_cells_box(logits, 0.5), [12 / 20, 3 / 15, 15 / 20, 6 / 15])
+    assert dense_cells_box(logits, 0.999) is None
+    # In infer: a dense head that reads every cell drilled makes the crop the whole frame.
+    torch.manual_seed(0)
+    model = ImageCompletionNet(replace(SMALL, crop_dense_threshold=0.5)).eval()
+    frame = np.full((120, 160, 3), 128, np.uint8)
+    with torch.no_grad():
+        model.dense_head.weight.zero_()
+        model.dense_head.bias.fill_(5.0)
+    np.testing.assert_allclose(infer(model, frame).crop_px, [0, 0, 160, 120])
+    with torch.no_grad():
+        model.dense_head.bias.fill_(-5.0)  # no cell drilled: the box head alone places it
+    alone = infer(model, frame)
+    model.config.crop_dense_threshold = 0.0
+    np.testing.assert_allclose(alone.crop_px, infer(model, frame).crop_px)
 
 
 def test_roi_align_samples_like_crop_box():
@@ -451,6 +496,48 @@ def test_evaluate_image_writes_the_test_figures_into_the_card_of_its_own_weights
     assert written["image_eval"]["mape"] == evaluation["mape"]
     assert written["reproduce"][0] == "craniodrill train image --kind egg"
     assert written["reproduce"][1].startswith("craniodrill evaluate image --kind egg --data")
+
+
+def test_config_overrides_are_typed_and_a_bad_one_names_its_key():
+    net, annotation, train = apply_config_overrides(
+        ["net.crop_margin=0.2", "train.box_jitter=1", "annotation.gaussian_sigma_px=2.5",
+         "net.box_head=edges"]
+    )
+    assert net.crop_margin == 0.2 and net.box_head == "edges"
+    assert train.box_jitter == 1.0 and isinstance(train.box_jitter, float)
+    assert annotation.gaussian_sigma_px == 2.5
+    assert net.input_width == ImageNetConfig().input_width  # the rest untouched
+    assert train.learning_rate == ImageTrainingConfig().learning_rate
+    for override, named in (
+        ("net.crop_marg=0.2", "crop_marg"),  # a typo: the known keys are listed
+        ("net.input_width=1.5", "net.input_width"),  # an int field given a float
+        ("train.threads=two", "train.threads"),
+        ("net.box_head=ring", "box_head"),  # the dataclass's own check
+        ("model.crop_margin=0.2", "SECTION"),
+        ("net.crop_margin", "SECTION.KEY=VALUE"),
+    ):
+        with pytest.raises(ValueError, match=named) as error:
+            apply_config_overrides([override])
+        assert "\n" not in str(error.value)
+
+
+def test_train_image_set_reaches_the_checkpoint_and_the_card(dataset, tmp_path):
+    from craniodrill.diagrams.cli import main
+
+    out = tmp_path / "image_net_egg.pt"
+    small = [f"net.{key}={getattr(SMALL, key)}" for key in ("input_width", "input_height",
+                                                            "map_size")]
+    args = ["train", "image", "--kind", "egg", "--data", str(dataset), "--out", str(out),
+            "--steps", "2", *[item for o in small for item in ("--set", o)],
+            "--set", "net.crop_margin=0.25", "--set", "train.workers=0",
+            "--set", "train.fps_threads=1"]
+    assert main(args) == 0
+    model = load_image_net(out)
+    assert model.config.crop_margin == 0.25 and model.config.map_size == SMALL.map_size
+    assert model.metadata["train_config"]["workers"] == 0
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["reproduce"][-1] == " ".join(["craniodrill", *args])
+    assert main([*args[:-2], "--set", "train.worker=0"]) == 2  # a typo: nothing trained
 
 
 def test_fps_measurement_restores_the_thread_count():
