@@ -31,7 +31,7 @@ import platform
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import cv2
@@ -98,8 +98,6 @@ def apply_config_overrides(
     field's type (an int is accepted for a float). A bad override raises ValueError naming
     it. The configurations are stored in the checkpoint, so the override travels with it.
     """
-    import dataclasses
-
     import yaml
 
     configs = {
@@ -116,11 +114,11 @@ def apply_config_overrides(
                 f"{', '.join(CONFIG_SECTIONS)}"
             )
         config = configs[section]
-        fields = {f.name: f for f in dataclasses.fields(config)}
-        if field not in fields:
+        names = [f.name for f in fields(config)]
+        if field not in names:
             raise ValueError(
                 f"--set {key}: {type(config).__name__} has no key '{field}' "
-                f"(keys: {', '.join(fields)})"
+                f"(keys: {', '.join(names)})"
             )
         try:
             value = yaml.safe_load(text)
@@ -134,7 +132,7 @@ def apply_config_overrides(
                 f"--set {key}: expected {type(default).__name__}, got {text!r}"
             )
         try:
-            configs[section] = dataclasses.replace(config, **{field: value})
+            configs[section] = replace(config, **{field: value})
         except ValueError as error:  # the dataclass's own check, e.g. an unknown box_head
             raise ValueError(f"--set {key}: {error}") from None
     return configs["net"], configs["annotation"], configs["train"]
