@@ -350,12 +350,12 @@ def grow_box(box_px: np.ndarray, margin: float) -> np.ndarray:
 def dense_cells_box(dense_logits: torch.Tensor, threshold: float) -> np.ndarray | None:
     """Normalised xyxy box of the 1/8 cells whose drilled probability is ≥ ``threshold``
     (channel 0 of one frame's dense logits, 2×h×w); None when no cell is."""
-    cells = torch.sigmoid(dense_logits[0]).numpy() >= threshold
-    rows, cols = np.nonzero(cells.any(1))[0], np.nonzero(cells.any(0))[0]
-    if rows.size == 0:
+    drilled = torch.sigmoid(dense_logits[0]).numpy()
+    box = box_from_completion(drilled, threshold)  # cells, as the annotation boxes pixels
+    if box is None:
         return None
-    h, w = cells.shape
-    return np.array([cols[0] / w, rows[0] / h, (cols[-1] + 1) / w, (rows[-1] + 1) / h])
+    h, w = drilled.shape
+    return np.asarray(box, dtype=np.float64) / [w, h, w, h]
 
 
 def crop_region(
