@@ -129,6 +129,49 @@ def detection_map(
     }
 
 
+# Bins of the true box's area (px^2, 640 x 480 frames) for ``box_breakdown``: the first
+# seconds of a cut (a short arc), partly cut rings, and rings cut all round.
+BOX_AREA_BINS = (0.0, 20_000.0, 100_000.0, float("inf"))
+
+
+def box_breakdown(
+    predicted_boxes: list,
+    true_boxes: list,
+    crops: list,
+    area_bins: tuple[float, ...] = BOX_AREA_BINS,
+) -> list[dict]:
+    """Where the detection loses: per bin of the true box's area (px^2), the number of
+    true boxes, their median IoU, the share read at IoU ≥ 0.5 and ≥ 0.95, and the share
+    that reach outside the map's crop by more than a pixel (the map cannot have seen
+    those parts; ``crops[i]`` None: no crop). Frames without a true box are left out;
+    a frame without a predicted box counts as IoU 0."""
+    rows = []
+    for predicted, truth, crop in zip(predicted_boxes, true_boxes, crops, strict=True):
+        if truth is None:
+            continue
+        truth = np.asarray(truth, dtype=np.float64)
+        iou = box_iou(predicted, truth) if predicted is not None else 0.0
+        outside = crop is None or bool(
+            np.any(truth[:2] < np.asarray(crop[:2], dtype=np.float64) - 1.0)
+            or np.any(truth[2:] > np.asarray(crop[2:], dtype=np.float64) + 1.0)
+        )
+        rows.append(((truth[2] - truth[0]) * (truth[3] - truth[1]), iou, outside))
+    table = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    breakdown = []
+    for low, high in zip(area_bins[:-1], area_bins[1:], strict=True):
+        in_bin = table[(table[:, 0] >= low) & (table[:, 0] < high)]
+        n = len(in_bin)
+        breakdown.append({
+            "area_px2": [low, high if np.isfinite(high) else None],
+            "n": n,
+            "median_iou": float(np.median(in_bin[:, 1])) if n else None,
+            "iou_at_least_0.5": float(np.mean(in_bin[:, 1] >= 0.5)) if n else None,
+            "iou_at_least_0.95": float(np.mean(in_bin[:, 1] >= 0.95)) if n else None,
+            "outside_crop": float(np.mean(in_bin[:, 2])) if n else None,
+        })
+    return breakdown
+
+
 def blur(rgb_uint8: np.ndarray, kernel: int) -> np.ndarray:
     """The robustness test's input: k×k Gaussian blur (k = 0: the original)."""
     if kernel == 0:
@@ -153,9 +196,10 @@ def evaluate(
 ) -> dict:
     """MAPE per blur level, mAP and FPS of ``model`` on a dataset split.
 
-    Returns {"mape": {"original", "k3", ...}, "map", "ap50", "ap75", "fps", "ms_per_frame",
-    "n_frames"}. ``annotation_config`` defaults to the one stored with the model; FPS is
-    measured on ``fps_threads`` torch threads (the issue's budget: 2).
+    Returns {"mape": {"original", "k3", ...}, "map", "ap50", "ap75", "boxes_by_area"
+    (:func:`box_breakdown`), "fps", "ms_per_frame", "n_frames"}. ``annotation_config``
+    defaults to the one stored with the model; FPS is measured on ``fps_threads`` torch
+    threads (the issue's budget: 2).
     """
     from craniodrill.perception.image_net import (
         assemble_prediction,
@@ -176,7 +220,7 @@ def evaluate(
     kernels = tuple(dict.fromkeys((0, *blur_kernels)))
     per_frame: dict[int, list[float | None]] = {k: [] for k in kernels}
     per_frame_drilled: list[float | None] = []  # ring pixels drilled in the truth only
-    boxes, scores, true_boxes, images = [], [], [], []
+    boxes, scores, true_boxes, crops, images = [], [], [], [], []
     iterator = frames
     if progress:
         from tqdm import tqdm
@@ -202,6 +246,7 @@ def evaluate(
                 boxes.append(inference.box_px)
                 scores.append(inference.score)
                 true_boxes.append(truth.box)
+                crops.append(inference.crop_px)
         if len(images) < 8:
             images.append(image)
     detection = detection_map(boxes, scores, true_boxes)
@@ -212,6 +257,7 @@ def evaluate(
         "map": detection["map"],
         "ap50": detection["ap50"],
         "ap75": detection["ap75"],
+        "boxes_by_area": box_breakdown(boxes, true_boxes, crops),
         "fps": timing["fps"],
         "ms_per_frame": timing["median_ms"],
         "n_frames": len(frames),

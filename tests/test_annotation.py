@@ -26,6 +26,7 @@ from craniodrill.perception.annotation import (
 )
 from craniodrill.perception.image_metrics import (
     average_precision,
+    box_breakdown,
     box_iou,
     detection_map,
     frame_mape,
@@ -281,6 +282,34 @@ def test_perfect_detection_is_map_100_even_with_negative_frames():
     ranked_badly = detection_map(predicted, [0.9, 0.95, 0.8], truth)
     assert ranked_badly["map"] == pytest.approx(100.0 * 2 / 3)  # precision 0, 1/2, 2/3
     assert detection_map(predicted, [0.9, 0.1, 0.8], [None, None, None])["map"] is None
+
+
+def test_box_breakdown_bins_true_boxes_by_area_and_flags_crops_that_miss_them():
+    small = (0.0, 0.0, 100.0, 100.0)  # 10,000 px^2: the first bin
+    arc = (0.0, 0.0, 200.0, 250.0)  # 50,000 px^2
+    ring = (0.0, 0.0, 400.0, 400.0)  # 160,000 px^2
+    predicted = [
+        np.array([0.0, 0.0, 100.0, 62.0]),  # IoU 0.62, inside its crop
+        None,  # no box: IoU 0; no crop: outside
+        np.array([0.0, 0.0, 200.0, 250.0]),  # exact
+        np.array([0.0, 0.0, 400.0, 380.0]),  # IoU 0.95
+        np.array([0.0, 0.0, 10.0, 10.0]),  # a frame without a true box: left out
+    ]
+    truth = [small, small, arc, ring, None]
+    crops = [(0, 0, 120, 120), None, (0, 0, 150, 260), (0, 0, 400.5, 401), (0, 0, 20, 20)]
+    bins = box_breakdown(predicted, truth, crops)
+    assert [b["area_px2"] for b in bins] == [[0.0, 20_000.0], [20_000.0, 100_000.0],
+                                            [100_000.0, None]]
+    assert [b["n"] for b in bins] == [2, 1, 1]
+    assert bins[0]["median_iou"] == pytest.approx(0.31)
+    assert bins[0]["iou_at_least_0.5"] == 0.5 and bins[0]["iou_at_least_0.95"] == 0.0
+    assert bins[0]["outside_crop"] == 0.5
+    assert bins[1]["median_iou"] == pytest.approx(1.0)
+    assert bins[1]["outside_crop"] == 1.0  # its crop ends 50 px short of the true box
+    assert bins[2]["iou_at_least_0.95"] == 1.0  # 0.95 exactly counts
+    assert bins[2]["outside_crop"] == 0.0  # within a pixel
+    empty = box_breakdown([None], [None], [None])
+    assert [b["n"] for b in empty] == [0, 0, 0] and empty[0]["median_iou"] is None
 
 
 def test_box_at_iou_062_counts_for_thresholds_050_to_060_only():
