@@ -194,12 +194,14 @@ def make_fusion(scenario: Scenario, force_model=None, offset_s: float = 0.0) -> 
     if force_model is None:
         return Fusion(planner.n, planner.m, planner.rate_hz, offset_s=offset_s)
     config, fit = force_model.config, force_model.metadata["acc_fit"]
+    # Measured by `evaluate force` (1.0, no blind range, for weights without it).
+    blind_level = float(force_model.metadata.get("force_blind_level", 1.0))
     return Fusion(
         planner.n, planner.m, planner.rate_hz, offset_s=offset_s, force_window=config.horizon,
         force_weights_k=force_weights(config.horizon, config.rate_hz, fit["a"], fit["b"]),
         memory_s=scenario.perception.fusion_memory_s,
-        # Measured by `evaluate force` (1.0, no blind range, for weights without it).
-        blind_level=float(force_model.metadata.get("force_blind_level", 1.0)),
+        blind_level=blind_level,
+        force_ceiling=blind_level if scenario.perception.fusion_force_ceiling else np.inf,
     )
 
 

@@ -72,6 +72,11 @@ class PerceptionConfig:
     # image_force: time constant of the force's per-point correction of the image,
     # carried between passes (systems/fusion.py); 0: the paper's rule, no memory. s
     fusion_memory_s: float = 0.0
+    # image_force, paper's rule: read force predictions as at most the force network's
+    # blind level (its metadata's force_blind_level; systems/fusion.py, Fusion); false:
+    # as they are. Full system, seeds 0-19 (2026-12-15): mice 11/20 with it, 1/20
+    # without (17 early stops); eggs 17/20, 16/20.
+    fusion_force_ceiling: bool = True
 
 
 @dc.dataclass

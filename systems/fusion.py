@@ -63,15 +63,19 @@ def fuse(
     c_force: np.ndarray | None,
     drill_index: int,
     w2_force: np.ndarray | None,
+    force_ceiling: float = np.inf,
 ) -> np.ndarray:
     """c = w1⊙c_image + w2⊙c_force over the n points; c_force applies at the K indices
-    following ``drill_index`` (cyclically), w1 = 1 - w2. Clipped to [0, 1]."""
+    following ``drill_index`` (cyclically), w1 = 1 - w2. Clipped to [0, 1].
+
+    ``force_ceiling``: c_force is read as at most this (``Fusion``'s docstring); inf
+    leaves it as it is (the paper's rule)."""
     c = np.array(c_image_n, dtype=float)
     if c_force is not None and len(c_force):
         n = len(c)
         indices = (drill_index + 1 + np.arange(len(c_force))) % n
         w2 = np.asarray(w2_force)
-        c[indices] = (1.0 - w2) * c[indices] + w2 * np.asarray(c_force)
+        c[indices] = (1.0 - w2) * c[indices] + w2 * np.minimum(c_force, force_ceiling)
     # np.clip(c, 0, 1) (NaN stays NaN) without np.clip's per-call overhead.
     return np.minimum(np.maximum(c, 0.0), 1.0)
 
@@ -140,6 +144,14 @@ class Fusion(LeafSystem):
     ``offset_s``. ``memory_s`` (s): 0 for the paper's rule, > 0 for the correction
     carried between passes (module docstring); ``blind_level``: there, force
     predictions at or above it only raise the image (``fuse_with_memory``).
+
+    ``force_ceiling`` (paper's rule only): force predictions are read as at most this,
+    the force network's blind level (``perception.fusion_force_ceiling``). Above that
+    completion the force looks the same at every level (``force_blind_level``), so a
+    prediction of 0.95 there says no more than one of the blind level: the force may lift
+    an image that reads low up to it, and only the image can say a point is further cut.
+    Without it a mouse network that regresses to the mean in its blind range (0.8 to 1)
+    lifted points of truth 0.6-0.8 to 0.89-0.94, and the stop came early.
     """
 
     def __init__(
@@ -152,6 +164,7 @@ class Fusion(LeafSystem):
         memory_s: float = 0.0,
         blind_level: float = 1.0,
         offset_s: float = 0.0,
+        force_ceiling: float = np.inf,
     ):
         super().__init__()
         self._n = n
@@ -161,6 +174,7 @@ class Fusion(LeafSystem):
         # The up-sampling from m to n points is fixed: its indices and weights once.
         self._upsampling = _upsampling(m, n)
         self._blind_level = float(blind_level)
+        self._force_ceiling = float(force_ceiling)
         self._c_image = self.DeclareVectorInputPort("c_image", m)
         self._use_force = force_window > 0
         if self._use_force:
@@ -181,7 +195,7 @@ class Fusion(LeafSystem):
             drill_index = int(self._drill_index.Eval(context)[0])
         w2 = self._w2 if self._use_force else None
         if self._correction is None:
-            fused = fuse(c_image_n, c_force, drill_index or 0, w2)
+            fused = fuse(c_image_n, c_force, drill_index or 0, w2, self._force_ceiling)
         else:
             fused, correction = fuse_with_memory(
                 c_image_n, c_force, drill_index or 0, w2,

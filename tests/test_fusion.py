@@ -121,6 +121,30 @@ def test_fusion_system_with_force_uses_valid_predictions_ahead_of_the_drill(tick
         previous = c.copy()
 
 
+def test_a_force_ceiling_reads_predictions_above_it_as_the_ceiling():
+    c_image = np.array([0.2, 0.2, 0.9, 0.5, 0.2])
+    w2 = np.array([0.5, 0.5, 0.5])
+    c_force = np.array([0.95, 0.9, 0.6])  # drill at 0: points 1, 2, 3
+    c = fuse(c_image, c_force, 0, w2, force_ceiling=0.8)
+    # 0.95 and 0.9 count as 0.8; 0.6, under the ceiling, as itself; 0 and 4 the image.
+    np.testing.assert_allclose(c, [0.2, 0.5, 0.85, 0.55, 0.2])
+    np.testing.assert_allclose(fuse(c_image, c_force, 0, w2, force_ceiling=0.95),
+                               fuse(c_image, c_force, 0, w2))  # none above it
+
+
+@settings(max_examples=25, deadline=None)
+@given(ticks=FORCE_TICKS, ceiling=st.floats(0.0, 1.0))
+def test_the_force_alone_never_lifts_a_point_above_its_ceiling(ticks, ceiling):
+    # Where c exceeds the ceiling it is the image's own reading that got it there.
+    fusion = Fusion(n=16, m=4, rate_hz=10.0, force_window=3, force_weights_k=W2,
+                    force_ceiling=ceiling)
+    image_max = np.zeros(16)
+    for (c_image, _, _, _), c in _stepped_outputs(fusion, ticks):
+        image_max = np.maximum(image_max, upsample_periodic(np.array(c_image), 16))
+        assert np.all(c <= np.maximum(image_max, ceiling) + 1e-12)
+        assert np.all(c >= 0.0)
+
+
 def test_fuse_with_memory_matches_fuse_in_the_window_and_keeps_the_correction_after():
     c_image = np.linspace(0.1, 0.8, 8)
     w2 = np.array([0.9, 0.8])

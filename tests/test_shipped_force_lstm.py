@@ -106,9 +106,9 @@ def test_the_egg_network_does_not_read_the_planners_bumps_as_cut():
 
 def test_full_system_egg_trial_succeeds(tmp_path):
     """The default egg drilled by the full system (shipped image network and force LSTM,
-    the paper's fusion rule) at image gain 1.0: it stops itself with the cut complete and
-    the membrane intact. (At the default gain 1.1 this egg under-drills, and other seeds
-    fail at either gain: README, Force-based completion and fusion.)"""
+    the force read no higher than its blind level) at image gain 1.0: it stops itself
+    with the cut complete and the membrane intact. (Other seeds fail: README,
+    Force-based completion and fusion.)"""
     from craniodrill.diagrams.scenario import load_scenario
     from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
     from craniodrill.hardware.log_reader import read_signal_log
