@@ -94,9 +94,13 @@ def benchmark_station_alone(scenario: Scenario) -> float:
 
 
 def benchmark_oracle_trial(scenario: Scenario) -> dict:
+    import copy
+
     from craniodrill.diagrams.metrics import trial_log_metrics
     from craniodrill.diagrams.trial import SIGNAL_LOG, run_trial
 
+    scenario = copy.deepcopy(scenario)
+    scenario.perception.mode = "oracle"
     scenario.simulation.progress = False
     with tempfile.TemporaryDirectory() as folder:
         summary = run_trial(scenario, out_dir=Path(folder))

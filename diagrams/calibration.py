@@ -45,7 +45,8 @@ def record_calibration_pairs(
     base = [*seeded_overrides(kind, seed), f"simulation.max_time_s={max_time_s}",
             "simulation.progress=false", "simulation.log_lcm=false",
             "perception.image_threads=1", f"perception.image_weights={weights}", *overrides]
-    scenario = load_scenario(overrides=[*base, "perception.camera_in_oracle=true"])
+    scenario = load_scenario(overrides=[*base, "perception.mode=oracle",
+                                        "perception.camera_in_oracle=true"])
     reader = make_image_completion(load_scenario(overrides=[*base, "perception.mode=image"]))
     planner = scenario.planner
     bar_index = progress_bar_indices(planner.n, planner.m)

@@ -32,8 +32,10 @@ from craniodrill.systems.supervisor import SupervisorConfig
 
 @dc.dataclass
 class PerceptionConfig:
-    # image | image_force | oracle (ground truth sampled like the camera, for tests).
-    mode: str = "oracle"
+    # image_force (the full system: the image network fused with the force LSTM) | image
+    # (the image network alone) | oracle (ground truth sampled like the camera: a fast
+    # loop for tests of other blocks, and the drive of the image datasets).
+    mode: str = "image_force"
     # The simulated microscope (its frame rate also paces the oracle's progress bar).
     camera: CameraConfig = dc.field(default_factory=CameraConfig)
     # Render camera frames in oracle mode too (datasets; costs ~7 ms a frame).

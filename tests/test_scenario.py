@@ -20,7 +20,9 @@ def test_default_scenario_has_the_design_keys():
     scenario = load_scenario()
     assert scenario == Scenario()
     assert scenario.specimen.kind == "egg"
-    assert scenario.perception.mode in ("image", "image_force", "oracle")
+    # The default is the full system (issue 5, item 8): image + force fused, plane fitting.
+    assert scenario.perception.mode == "image_force"
+    assert scenario.planner.plane_fit
     assert scenario.planner.n == 320 and scenario.planner.m == 32
     assert scenario.planner.diameter == 0.008 and scenario.planner.v_z == -6.0e-6
     assert scenario.planner.stop_fraction == 0.8 and scenario.planner.stop_level == 0.85

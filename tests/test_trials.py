@@ -40,7 +40,8 @@ def test_target_at_sample_times_moves_each_log_time_to_the_step_it_stands_for():
     ids=["egg", "mouse"],
 )
 def test_oracle_trial_drills_through(tmp_path, overrides):
-    scenario = load_scenario(overrides=["simulation.progress=false", *overrides])
+    scenario = load_scenario(overrides=["simulation.progress=false", "perception.mode=oracle",
+                                        *overrides])
     summary = run_trial(scenario, out_dir=tmp_path)
     assert summary["stop_reason"] == "completed"
     assert summary["outcome"] == "success", summary
