@@ -162,7 +162,8 @@ def run_ablation(kind: str, trials: int, out_dir: Path, settings: Sequence[str] 
     (out_dir / RUN_FILE).write_text(json.dumps(started_with, indent=2) + "\n")
     seeds = range(first_seed, first_seed + trials)
     # One torch thread a trial wherever trials run side by side (the caller's win).
-    threads = ["perception.image_threads=1"] if executor or workers > 1 else []
+    threads = (["perception.image_threads=1", "perception.image_worker=false"]
+               if executor or workers > 1 else [])
     order = [(name, seed) for seed in seeds for name in settings]
     results: dict[tuple[str, int], dict] = {}
     if resume:

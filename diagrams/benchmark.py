@@ -21,8 +21,12 @@ Figures (keys of ``benchmark.json``):
   under ``image_trial_skipped``, when the egg weights are not in ``models/``.
 - ``realtime_factor_full_trial``: the same trial with ``perception.mode: image_force``
   (camera, image network, force LSTM, fusion); ``lstm_ms_median`` / ``_p99``: the force
-  network's call per 20 Hz tick in that trial; ``full_trial_*`` its outcome. Skipped,
-  with the reason under ``full_trial_skipped``, without both checkpoints in ``models/``.
+  network's call per 20 Hz tick in that trial; ``full_trial_*`` its outcome. With
+  ``perception.image_worker`` (the default) the image network runs in its worker process,
+  and the peer is the same trial with it in process: ``realtime_factor_full_trial_in_
+  process``, ``full_trial_worker_speedup`` (the ratio) and ``full_trial_same_with_worker``
+  (outcome and mean completion equal). Skipped, with the reason under
+  ``full_trial_skipped``, without both checkpoints in ``models/``.
 - ``ik_*`` / ``drake_diffik_*``: see ``craniodrill.diagrams.ik_benchmark``.
 - ``hw_*``: the hardware diagram against the LCM emulator, as two processes for
   ``HARDWARE_BENCH_S`` over UDP multicast in a network namespace
@@ -191,13 +195,26 @@ def benchmark_full_trial(scenario: Scenario) -> dict:
 
     with tempfile.TemporaryDirectory() as folder:
         summary = run_trial(scenario, out_dir=Path(folder), on_chunk=keep_systems)
-    return {
+    results = {
         "realtime_factor_full_trial": summary["realtime_factor"],
         **_percentiles_ms(seen["force_completion"].update_seconds, "lstm_ms"),
         "full_trial_outcome": summary["outcome"],
         "full_trial_simulated_s": summary["simulated_time_s"],
         "full_trial_wall_s": summary["wall_time_s"],
+        "full_trial_image_worker": scenario.perception.image_worker,
     }
+    if scenario.perception.image_worker:
+        # The peer: the same trial with the image network in this process.
+        scenario.perception.image_worker = False
+        with tempfile.TemporaryDirectory() as folder:
+            peer = run_trial(scenario, out_dir=Path(folder))
+        results.update({
+            "realtime_factor_full_trial_in_process": peer["realtime_factor"],
+            "full_trial_worker_speedup": summary["realtime_factor"] / peer["realtime_factor"],
+            "full_trial_same_with_worker": (peer["outcome"], peer["completion_mean"])
+            == (summary["outcome"], summary["completion_mean"]),
+        })
+    return results
 
 
 HARDWARE_BENCH_S = 20.0  # controller run time of the hardware benchmark, s

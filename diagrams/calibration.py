@@ -47,7 +47,8 @@ def record_calibration_pairs(
             "perception.image_threads=1", f"perception.image_weights={weights}", *overrides]
     scenario = load_scenario(overrides=[*base, "perception.mode=oracle",
                                         "perception.camera_in_oracle=true"])
-    reader = make_image_completion(load_scenario(overrides=[*base, "perception.mode=image"]))
+    reader = make_image_completion(load_scenario(overrides=[*base, "perception.mode=image"]),
+                                   worker=False)
     planner = scenario.planner
     bar_index = progress_bar_indices(planner.n, planner.m)
     bar_xy = reader.bar_xy

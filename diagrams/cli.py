@@ -354,6 +354,7 @@ def _inspect(args: argparse.Namespace) -> int:
     from craniodrill.diagrams.trial import build_trial
 
     scenario = load_scenario(args.scenario, args.overrides)
+    scenario.perception.image_worker = False  # drawn, not run: no worker process
     trial = build_trial(scenario, hardware=args.hardware)
     try:
         path = draw_diagram(trial.diagram, Path(args.out), max_depth=args.depth)

@@ -103,8 +103,10 @@ def image_weights_path(scenario: Scenario) -> Path:
     return _checkpoint_path(scenario.perception.image_weights, "image_net", scenario)
 
 
-def make_image_completion(scenario: Scenario) -> System:
-    """The ``image_completion`` block with the trained network for the specimen kind."""
+def make_image_completion(scenario: Scenario, worker: bool | None = None) -> System:
+    """The ``image_completion`` block with the trained network for the specimen kind; with
+    ``worker`` (None: ``perception.image_worker``) its network also runs in a child
+    process, overlapped with the simulation (``perception.frame_worker``)."""
     path = image_weights_path(scenario)
     if not path.is_file():
         raise ScenarioError(
@@ -131,6 +133,12 @@ def make_image_completion(scenario: Scenario) -> System:
         focal_px=camera.width * camera.working_distance / camera.field_of_view_width,
         principal_point=((camera.width - 1) / 2.0, (camera.height - 1) / 2.0),
     )
+    prefetch = None
+    if scenario.perception.image_worker if worker is None else worker:
+        from craniodrill.perception.frame_worker import FramePredictorProcess
+
+        prefetch = FramePredictorProcess(path, (camera.width, camera.height),
+                                         scenario.perception.image_threads)
     return ImageCompletion(
         make_frame_predictor(model, scenario.perception.image_threads), pinhole,
         (camera.width, camera.height),
@@ -141,6 +149,7 @@ def make_image_completion(scenario: Scenario) -> System:
         calibration=model.metadata.get("bar_calibration"),
         gain=scenario.perception.image_completion_gain,
         test_blur_kernel=scenario.perception.image_test_blur,
+        prefetch=prefetch,
     )
 
 

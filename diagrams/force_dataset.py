@@ -188,7 +188,8 @@ def record_force_dataset(
     (out_dir / "trials").mkdir(parents=True, exist_ok=True)
     splits = split_of_trials(trials, first_seed)
     # With several workers, one torch thread each (the image network in the loop).
-    threads = ("perception.image_threads=1",) if workers > 1 else ()
+    threads = (("perception.image_threads=1", "perception.image_worker=false")
+               if workers > 1 else ())
     extra = (*threads, *overrides)
     recorded = _recorded_entries(out_dir, kind, mode, max_time_s, overrides)
     jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)

@@ -179,7 +179,11 @@ def build_hardware_trial(
         sources[name] = station.GetOutputPort(name)
     sources["e_stop"] = stop.GetOutputPort("e_stop")
     sources["fault"] = station.GetOutputPort("station.fault")
-    controller = add_controller(builder, scenario, sources, start,
+    # In real time the controller waits for each frame anyway: the network runs in this
+    # process, and the camera-to-command latency is measured on exactly that.
+    in_process = dc.replace(scenario, perception=dc.replace(scenario.perception,
+                                                            image_worker=False))
+    controller = add_controller(builder, in_process, sources, start,
                                 stage_offset_s=scenario.hardware.stage_offset_s)
     builder.Connect(controller.q_cmd, station.GetInputPort("arm.position_commanded"))
     sender = builder.AddNamedSystem("drill_status", DrillStatusSender(scenario.planner.n))

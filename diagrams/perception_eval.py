@@ -84,6 +84,7 @@ def _trial(kind: str, seed: int, kernel: int, overrides: Sequence[str], out_dir:
     folder = Path(out_dir) / blur_key(kernel)
     summary = run_one(kind, seed, [
         "perception.mode=image_force", "perception.image_threads=1",
+        "perception.image_worker=false",
         f"perception.image_test_blur={kernel}", *overrides, "simulation.log_lcm=true",
     ], str(folder))
     if summary["outcome"] == "error":

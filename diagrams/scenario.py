@@ -49,6 +49,12 @@ class PerceptionConfig:
     # latency p95 was higher in six paired two-process runs out of six (2026-12-14: 64-156
     # ms with torch's default, 48-79 ms with one). Sweeps and dataset pools set 1 too.
     image_threads: int = 1
+    # Simulation: run the image network in a child process, each frame handed over as soon
+    # as the camera renders it and its answer taken at the next camera tick, where the
+    # block would have run the network itself: the same predictions, computed on the
+    # second core while this process goes on (perception/frame_worker.py). The hardware
+    # controller and trials run side by side (sweep, ablation, datasets) leave it off.
+    image_worker: bool = True
     # Image mode: bar points closer than this (xy) to the tip are taken as under the
     # drill, besides those the network marks as drill, m.
     image_occlusion_radius: float = 0.5e-3

@@ -91,8 +91,10 @@ def run_sweep(
         results = [run_one(kind, seed, overrides, folder) for seed in seeds]
     else:
         # A fresh process a trial: nothing cached by one trial slows the next one down.
-        # One torch thread a worker (prepended: the caller's overrides still win).
-        worker_overrides = ["perception.image_threads=1", *overrides]
+        # One torch thread a worker and no second process for the image network (the
+        # cores are taken); prepended: the caller's overrides still win.
+        worker_overrides = ["perception.image_threads=1", "perception.image_worker=false",
+                            *overrides]
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers,
                                                     max_tasks_per_child=1) as pool:
             futures = [pool.submit(run_one, kind, s, worker_overrides, folder) for s in seeds]

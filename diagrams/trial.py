@@ -194,6 +194,10 @@ def run_trial(
     finally:
         if trial.log is not None:
             trial.log.close()
+        systems = trial.controller.systems if trial.controller is not None else {}
+        close = getattr(systems.get("image_completion"), "close", None)
+        if close is not None:  # its network's worker process, if it has one
+            close()
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

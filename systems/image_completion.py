@@ -28,7 +28,11 @@ lens's intrinsics):
   no box (objectness below the network's threshold) changes nothing.
 
 Inference runs in a periodic unrestricted update at the camera's rate; the outputs copy
-from the state. The heat-map overlay (``overlay``) is drawn from the stored maps when
+from the state. The update at tick k + 1 reads the frame the camera rendered at tick k,
+so with a ``prefetch`` worker (``perception.frame_worker``) a periodic publish event just
+after each tick hands the new frame over, and the next update takes the worker's answer
+instead of running the network itself: the same prediction, overlapped with the rest of
+the simulation. The heat-map overlay (``overlay``) is drawn from the stored maps when
 pulled (for viewers only; nothing in the loop pulls it).
 """
 
@@ -161,6 +165,10 @@ class ImageCompletion(LeafSystem):
     on the calibrated reading (capped at 1); ``test_blur_kernel`` k > 0 blurs each frame
     with a k x k Gaussian (``perception.image_metrics.blur``) before the network, the
     robustness test of the paper's Tables I and II (not part of the timed update).
+    ``prefetch`` (optional) has ``submit(frame)`` and ``take(frame) -> Prediction | None``
+    (``perception.frame_worker.FramePredictorProcess``): each new frame is submitted
+    ``prefetch_delay_s`` after the tick that rendered it, and the next update uses
+    ``take``'s answer (``predict`` when it gives None).
     """
 
     def __init__(
@@ -182,9 +190,14 @@ class ImageCompletion(LeafSystem):
         radial_samples: int = 7,
         angular_samples: int = 3,
         test_blur_kernel: int = 0,
+        prefetch=None,
+        prefetch_delay_s: float = 1e-4,
     ):
         super().__init__()
         progress_bar_indices(n, m)  # n must be a multiple of m
+        if prefetch is not None and not 0.0 < prefetch_delay_s < 1.0 / rate_hz:
+            raise ValueError(f"prefetch_delay_s must lie inside one frame period "
+                             f"(0, {1.0 / rate_hz}) s, got {prefetch_delay_s}")
         self._predict = predict
         self._camera = camera
         self._m = int(m)
@@ -204,6 +217,7 @@ class ImageCompletion(LeafSystem):
             if smoothing_time_constant > 0 else 1.0
         )
         self.update_seconds: list[float] = []  # wall time of each network update (benchmark)
+        self.prefetched_frames = 0  # updates that took the prefetch worker's answer
         self._rgb = self.DeclareAbstractInputPort(
             "rgb_image", AbstractValue.Make(np.zeros((height_px, width, 3), np.uint8))
         )
@@ -215,6 +229,10 @@ class ImageCompletion(LeafSystem):
                       np.zeros((height_px, width), bool), np.zeros((height_px, width, 3), np.uint8))
         self._seen = self.DeclareAbstractState(AbstractValue.Make(blank))
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self._prefetch = prefetch
+        if prefetch is not None:
+            # A publish event sees the state after the updates of the tick before it.
+            self.DeclarePeriodicPublishEvent(1.0 / rate_hz, prefetch_delay_s, self._submit)
         from_state = {self.abstract_state_ticket(self._seen)}
         self.DeclareVectorOutputPort(
             "c_image", m, lambda c, out: out.SetFromVector(self._state(c).bar), from_state
@@ -238,6 +256,12 @@ class ImageCompletion(LeafSystem):
         seen = self._state(context)
         return heatmap_overlay(seen.rgb, seen.completion, seen.box)
 
+    def close(self) -> None:
+        """Ends the prefetch worker, if any (the block predicts in process after it)."""
+        if self._prefetch is not None:
+            self._prefetch.close()
+            self._prefetch = None
+
     @property
     def bar_xy(self) -> np.ndarray:
         """The m progress-bar points' xy in F_R (m, 2), m."""
@@ -253,15 +277,33 @@ class ImageCompletion(LeafSystem):
         return read_progress_bar(prediction.completion_full, prediction.drill_full,
                                  self._samples_px)
 
-    def _update(self, context: Context, state: State) -> EventStatus:
-        previous = self._state(context)
+    def _network_input(self, context: Context) -> np.ndarray | None:
+        """The frame on ``rgb_image`` as the network sees it; None before the first."""
         frame = self._rgb.Eval(context)
         if not frame.any():  # the camera has not rendered yet
-            return EventStatus.DidNothing()
+            return None
         if self._test_blur_kernel:  # the robustness test's perturbation: not timed
             frame = blur(frame, self._test_blur_kernel)
+        return frame
+
+    def _submit(self, context: Context) -> EventStatus:
+        frame = self._network_input(context)
+        if frame is None:
+            return EventStatus.DidNothing()
+        self._prefetch.submit(frame)
+        return EventStatus.Succeeded()
+
+    def _update(self, context: Context, state: State) -> EventStatus:
+        previous = self._state(context)
+        frame = self._network_input(context)
+        if frame is None:
+            return EventStatus.DidNothing()
         start = time.perf_counter()
-        prediction = self._predict(frame)
+        prediction = self._prefetch.take(frame) if self._prefetch is not None else None
+        if prediction is None:
+            prediction = self._predict(frame)
+        else:
+            self.prefetched_frames += 1
         tip = self._tip_pose.Eval(context).translation()
         near_tip = np.hypot(*(self._bar_xy - tip[:2]).T) < self._occlusion_radius
         if prediction.box_px is None:
