@@ -16,9 +16,10 @@ equal the in-process ones bit for bit (``tests/test_frame_worker.py``).
 
 The protocol is one line each way per frame on the child's stdin / stdout: ``frame`` in;
 ``{"box": [x1, y1, x2, y2] | null, "score": s}`` out, the maps in their own memory-mapped
-files. The child prints ``ready`` once its model is loaded, and ends on ``quit`` or when
-its stdin closes (so it never outlives this process). If it dies, ``take`` says so once
-on stderr and returns None from then on: the block predicts in process, the trial goes on.
+files. The child prints ``ready`` once its model is loaded, and ends when its stdin
+closes (so it never outlives this process), removing the buffers' folder. If it dies,
+``take`` says so once on stderr and returns None from then on: the block predicts in
+process, the trial goes on.
 
 No Drake imports (``perception/`` holds torch code only).
 """
@@ -149,17 +150,23 @@ def serve(weights: str, width: int, height: int, threads: int, folder: str) -> N
     model = load_image_net(Path(weights), fuse=True)
     frame, completion, drill = _maps(Path(folder), width, height, "r+")
     out = sys.stdout.buffer
-    out.write(b"ready\n")
-    out.flush()
-    for line in sys.stdin.buffer:
-        if line.strip() != b"frame":
-            break
-        prediction = predict(model, np.asarray(frame))
-        completion[...] = prediction.completion_full
-        drill[...] = prediction.drill_full
-        box = None if prediction.box_px is None else [float(v) for v in prediction.box_px]
-        out.write(json.dumps({"box": box, "score": prediction.score}).encode() + b"\n")
+    try:
+        out.write(b"ready\n")
         out.flush()
+        for line in sys.stdin.buffer:
+            if line.strip() != b"frame":
+                break
+            prediction = predict(model, np.asarray(frame))
+            completion[...] = prediction.completion_full
+            drill[...] = prediction.drill_full
+            box = None if prediction.box_px is None else [float(v) for v in prediction.box_px]
+            out.write(json.dumps({"box": box, "score": prediction.score}).encode() + b"\n")
+            out.flush()
+    except BrokenPipeError:
+        pass  # the parent is gone
+    finally:
+        # The buffers go with the child too, so a parent killed outright leaves none.
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -101,6 +101,20 @@ def test_a_dead_worker_says_so_once_and_answers_nothing(frames, capsys):
         process.close()
 
 
+def test_the_worker_removes_its_buffers_when_its_parent_goes(frames):
+    process = FramePredictorProcess(WEIGHTS, (640, 480), threads=1)
+    folder = process._folder
+    try:
+        process.submit(frames[0])
+        assert process.take(frames[0]) is not None
+        assert folder.is_dir()
+        process._process.stdin.close()  # what the child sees when its parent is killed
+        assert process._process.wait(timeout=60) == 0
+        assert not folder.exists()
+    finally:
+        process.close()
+
+
 def test_the_prefetch_delay_must_lie_inside_a_frame_period(worker):
     with pytest.raises(ValueError, match="prefetch_delay_s"):
         ImageCompletion(lambda frame: None, None, (640, 480), np.zeros(2), 0.008, 0.1,
