@@ -287,8 +287,8 @@ class ImageCompletion(LeafSystem):
         return frame
 
     def _submit(self, context: Context) -> EventStatus:
-        frame = self._network_input(context)
-        if frame is None:
+        frame = self._network_input(context) if self._prefetch is not None else None
+        if frame is None:  # no frame yet, or the worker closed
             return EventStatus.DidNothing()
         self._prefetch.submit(frame)
         return EventStatus.Succeeded()
