@@ -115,6 +115,48 @@ def test_the_worker_removes_its_buffers_when_its_parent_goes(frames):
         process.close()
 
 
+def _block_on_a_still_frame(frame: np.ndarray, worker: bool):
+    """The image_completion block (shipped egg network) fed one frame, in a simulator."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantValueSource
+
+    from craniodrill.diagrams.controller import make_image_completion
+
+    builder = DiagramBuilder()
+    block = builder.AddSystem(make_image_completion(
+        load_scenario(overrides=["perception.mode=image"]), worker=worker))
+    source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(frame)))
+    tip = builder.AddSystem(ConstantValueSource(AbstractValue.Make(RigidTransform())))
+    builder.Connect(source.get_output_port(), block.GetInputPort("rgb_image"))
+    builder.Connect(tip.get_output_port(), block.GetInputPort("tip_pose"))
+    simulator = Simulator(builder.Build())
+
+    def bar() -> np.ndarray:
+        context = block.GetMyContextFromRoot(simulator.get_context())
+        return block.GetOutputPort("c_image").Eval(context).copy()
+
+    return block, simulator, bar
+
+
+def test_the_block_takes_the_workers_answers_and_predicts_itself_once_it_is_closed(frames):
+    block, simulator, bar = _block_on_a_still_frame(frames[1], worker=True)
+    # Updates at 0, 0.1, 0.2 and 0.3: the first in process (nothing was handed over
+    # yet), the others on the frames handed over 0.1 ms after the tick before.
+    simulator.AdvanceTo(0.35)
+    assert block.prefetched_frames == 3 and len(block.update_seconds) == 4
+    block.close()
+    simulator.AdvanceTo(0.65)
+    assert block.prefetched_frames == 3 and len(block.update_seconds) == 7
+    # The same bar as a block that never had a worker.
+    alone, alone_simulator, alone_bar = _block_on_a_still_frame(frames[1], worker=False)
+    alone_simulator.AdvanceTo(0.65)
+    assert alone.prefetched_frames == 0 and len(alone.update_seconds) == 7
+    np.testing.assert_array_equal(bar(), alone_bar())
+    assert bar().max() > 0.0
+
+
 def test_the_prefetch_delay_must_lie_inside_a_frame_period(worker):
     with pytest.raises(ValueError, match="prefetch_delay_s"):
         ImageCompletion(lambda frame: None, None, (640, 480), np.zeros(2), 0.008, 0.1,
