@@ -76,7 +76,6 @@ class FramePredictorProcess:
             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
         )
         self._finalizer = weakref.finalize(self, _stop, self._process, str(self._folder))
-        self._ready = False
         self._pending: np.ndarray | None = None  # the frame in flight
         self.failed = False
 
@@ -123,8 +122,7 @@ class FramePredictorProcess:
             if not line:
                 self._fail()
                 return None
-            if line.strip() == b"ready":
-                self._ready = True
+            if line.strip() == b"ready":  # the child's model is loaded
                 continue
             return json.loads(line)
 
