@@ -41,7 +41,7 @@ import statistics
 from collections.abc import Sequence
 from pathlib import Path
 
-from craniodrill.diagrams.sweep import OUTCOMES, run_one
+from craniodrill.diagrams.sweep import OUTCOMES, SIDE_BY_SIDE_OVERRIDES, run_one
 
 SETTINGS: dict[str, tuple[str, ...]] = {
     "image_only": ("perception.mode=image", "planner.plane_fit=false"),
@@ -162,8 +162,7 @@ def run_ablation(kind: str, trials: int, out_dir: Path, settings: Sequence[str] 
     (out_dir / RUN_FILE).write_text(json.dumps(started_with, indent=2) + "\n")
     seeds = range(first_seed, first_seed + trials)
     # One torch thread a trial wherever trials run side by side (the caller's win).
-    threads = (["perception.image_threads=1", "perception.image_worker=false"]
-               if executor or workers > 1 else [])
+    threads = list(SIDE_BY_SIDE_OVERRIDES) if executor or workers > 1 else []
     order = [(name, seed) for seed in seeds for name in settings]
     results: dict[tuple[str, int], dict] = {}
     if resume:

@@ -37,6 +37,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, LeafSystem, State
 
+from craniodrill.diagrams.sweep import SIDE_BY_SIDE_OVERRIDES
 from craniodrill.perception.force_lstm import CHANNELS, INDEX
 from craniodrill.systems.force_completion import ForceFeatureWindow
 from craniodrill.systems.fusion import drill_index_of
@@ -187,9 +188,8 @@ def record_force_dataset(
     out_dir = Path(out_dir)
     (out_dir / "trials").mkdir(parents=True, exist_ok=True)
     splits = split_of_trials(trials, first_seed)
-    # With several workers, one torch thread each (the image network in the loop).
-    threads = (("perception.image_threads=1", "perception.image_worker=false")
-               if workers > 1 else ())
+    # With several workers, each trial takes one core (the image network in the loop).
+    threads = SIDE_BY_SIDE_OVERRIDES if workers > 1 else ()
     extra = (*threads, *overrides)
     recorded = _recorded_entries(out_dir, kind, mode, max_time_s, overrides)
     jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)

@@ -79,12 +79,11 @@ def trial_errors(log_path: Path, drilling_end_s: float) -> dict:
 
 def _trial(kind: str, seed: int, kernel: int, overrides: Sequence[str], out_dir: str) -> dict:
     """One held-out trial at one blur level, with its errors (a picklable job)."""
-    from craniodrill.diagrams.sweep import run_one
+    from craniodrill.diagrams.sweep import SIDE_BY_SIDE_OVERRIDES, run_one
 
     folder = Path(out_dir) / blur_key(kernel)
     summary = run_one(kind, seed, [
-        "perception.mode=image_force", "perception.image_threads=1",
-        "perception.image_worker=false",
+        "perception.mode=image_force", *SIDE_BY_SIDE_OVERRIDES,
         f"perception.image_test_blur={kernel}", *overrides, "simulation.log_lcm=true",
     ], str(folder))
     if summary["outcome"] == "error":

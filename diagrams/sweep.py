@@ -19,6 +19,12 @@ import numpy as np
 OUTCOMES = ("success", "under_drill", "over_drill_model", "over_drill_intervened", "timeout")
 
 
+# What a trial run beside others sets (prepended: a caller's own overrides still win):
+# one torch thread, and no worker process for the image network, since the cores are
+# taken.
+SIDE_BY_SIDE_OVERRIDES = ("perception.image_threads=1", "perception.image_worker=false")
+
+
 def seeded_overrides(kind: str, seed: int) -> list[str]:
     """Scenario overrides that make specimen ``seed`` of ``kind``."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
@@ -91,10 +97,7 @@ def run_sweep(
         results = [run_one(kind, seed, overrides, folder) for seed in seeds]
     else:
         # A fresh process a trial: nothing cached by one trial slows the next one down.
-        # One torch thread a worker and no second process for the image network (the
-        # cores are taken); prepended: the caller's overrides still win.
-        worker_overrides = ["perception.image_threads=1", "perception.image_worker=false",
-                            *overrides]
+        worker_overrides = [*SIDE_BY_SIDE_OVERRIDES, *overrides]
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers,
                                                     max_tasks_per_child=1) as pool:
             futures = [pool.submit(run_one, kind, s, worker_overrides, folder) for s in seeds]
