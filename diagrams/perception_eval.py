@@ -82,6 +82,7 @@ def _trial(kind: str, seed: int, kernel: int, overrides: Sequence[str], out_dir:
     from craniodrill.diagrams.sweep import SIDE_BY_SIDE_OVERRIDES, run_one
 
     folder = Path(out_dir) / blur_key(kernel)
+    # The worker stays off at any --workers: the FPS column times the network in process.
     summary = run_one(kind, seed, [
         "perception.mode=image_force", *SIDE_BY_SIDE_OVERRIDES,
         f"perception.image_test_blur={kernel}", *overrides, "simulation.log_lcm=true",
