@@ -178,6 +178,13 @@ def _make_parser() -> argparse.ArgumentParser:
     force.add_argument("--workers", type=int, default=2, help="parallel trial processes")
     force.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append",
                        default=[], help="scenario override applied to every trial")
+    force.add_argument("--vary-speed", type=float, nargs=2, metavar=("LO", "HI"),
+                       default=None, help="draw each trial's descent speed -planner.v_z "
+                       "uniformly in [LO, HI] um/s, so the feed at a given completion "
+                       "differs between trials")
+    force.add_argument("--vary-exponent", type=float, nargs=2, metavar=("LO", "HI"),
+                       default=None, help="--mode oracle: draw each trial's "
+                       "perception.oracle_exponent log-uniformly in [LO, HI]")
 
     train = commands.add_parser("train", help="train a perception network (CPU, seeded)")
     train_kinds = train.add_subparsers(dest="network", metavar="WHAT", required=True)
@@ -493,6 +500,9 @@ def _dataset_force(args: argparse.Namespace) -> int:
         index = record_force_dataset(
             args.kind, args.trials, Path(args.out), first_seed=args.first_seed, mode=args.mode,
             max_time_s=args.max_time, workers=args.workers, overrides=tuple(args.overrides),
+            vary_v_z=None if args.vary_speed is None
+            else tuple(-1e-6 * speed for speed in args.vary_speed),
+            vary_exponent=args.vary_exponent,
         )
     except ValueError as error:
         print(f"craniodrill: {error}", file=sys.stderr)
@@ -656,6 +666,10 @@ def _dataset_command(data: Path, what: str, out: str | None = None) -> str | Non
         flags.append(("--mode", recorded["mode"]))
     flags += [("--max-time", recorded["max_time_s"]), ("--out", out if out is not None else data)]
     flags += [("--set", override) for override in recorded.get("overrides", [])]
+    if "vary_v_z" in recorded:
+        flags.append(("--vary-speed", " ".join(f"{-1e6 * v:g}" for v in recorded["vary_v_z"])))
+    if "vary_exponent" in recorded:
+        flags.append(("--vary-exponent", " ".join(f"{e:g}" for e in recorded["vary_exponent"])))
     return " ".join([f"craniodrill dataset {what}", *(f"{flag} {value}" for flag, value in flags)])
 
 

@@ -86,6 +86,7 @@ def _default_image_completion(scenario: Scenario, points_xy: np.ndarray) -> Syst
             scenario.planner.m,
             rate_hz=scenario.perception.camera.rate_hz,
             occlusion_radius=scenario.perception.occlusion_radius,
+            exponent=scenario.perception.oracle_exponent,
         )
     return make_image_completion(scenario)
 

@@ -25,6 +25,16 @@ point's own completion never decreases.
 
 Each trial also gets its own force-sensor seed (``force.seed`` = the trial's seed), so
 the noise, drift and calibration differ between trials as between sessions on the bench.
+
+Feed variation (``vary_v_z``, ``vary_exponent``; ``--vary-speed LO HI`` in um/s,
+``--vary-exponent LO HI``): the thrust grows with the feed (``systems/specimen.py``), and
+the planner's feed at a point is ``(1 - c) v_z``. Recorded at one v_z and driven by an
+estimate close to the truth, the feed at a given truth is always the same, so a network
+trained on it reads a slower feed (in the full system: the fused estimate running ahead)
+as a deeper cut (README, *Table II for our system*). With these ranges each trial draws
+its nominal ``planner.v_z`` uniformly and, oracle mode only, the oracle's
+``perception.oracle_exponent`` log-uniformly (``trial_variation``, from the trial's
+seed), so the feed at a given truth differs between trials; the draw is in the index entry.
 """
 
 from __future__ import annotations
@@ -93,6 +103,21 @@ class ForceRecorder(LeafSystem):
         return rows[np.asarray(self.times) <= until_s + 1e-9]
 
 
+def trial_variation(
+    seed: int, vary_v_z: tuple[float, float] | None, vary_exponent: tuple[float, float] | None
+) -> dict[str, float]:
+    """The nominal v_z (m/s, uniform in ``vary_v_z``) and the oracle's exponent
+    (log-uniform in ``vary_exponent``) of dataset trial ``seed``; the keys drawn only."""
+    rng = np.random.default_rng([int(seed), 0xFEED])
+    drawn: dict[str, float] = {}
+    if vary_v_z is not None:
+        drawn["planner.v_z"] = float(rng.uniform(*sorted(vary_v_z)))
+    if vary_exponent is not None:
+        low, high = np.log(sorted(vary_exponent))
+        drawn["perception.oracle_exponent"] = float(np.exp(rng.uniform(low, high)))
+    return drawn
+
+
 def trial_overrides(kind: str, seed: int, mode: str, max_time_s: float) -> list[str]:
     """The scenario of dataset trial ``seed``: the seeded specimen, no force fusion."""
     from craniodrill.diagrams.sweep import seeded_overrides
@@ -109,15 +134,18 @@ def trial_overrides(kind: str, seed: int, mode: str, max_time_s: float) -> list[
 
 def record_trial(
     kind: str, seed: int, trial: int, split: str, out_dir: str, mode: str, max_time_s: float,
-    extra_overrides: tuple[str, ...] = (),
+    extra_overrides: tuple[str, ...] = (), variation: dict[str, float] | None = None,
 ) -> dict:
     """Runs one trial and writes its S x 8 table; returns its index entry (a picklable
-    entry point for process pools)."""
+    entry point for process pools). ``variation``: the trial's drawn keys
+    (``trial_variation``), applied after ``extra_overrides``."""
     from craniodrill.diagrams.scenario import load_scenario
     from craniodrill.diagrams.trial import run_trial
 
+    variation = dict(variation or {})
     scenario = load_scenario(
-        overrides=[*trial_overrides(kind, seed, mode, max_time_s), *extra_overrides]
+        overrides=[*trial_overrides(kind, seed, mode, max_time_s), *extra_overrides,
+                   *(f"{key}={value!r}" for key, value in variation.items())]
     )
     planner = scenario.planner
     recorder = ForceRecorder(planner.n, np.asarray(planner.center))
@@ -135,13 +163,14 @@ def record_trial(
     table = recorder.table(summary["drilling_time_s"] if stopped else None)
     name = f"trials/t{trial:04d}.npy"
     np.save(Path(out_dir) / name, table)
-    return {"file": name, "trial": trial, "seed": seed, "split": split, "rows": int(len(table)),
-            "outcome": summary["outcome"], "drilling_time_s": summary["drilling_time_s"]}
+    entry = {"file": name, "trial": trial, "seed": seed, "split": split, "rows": int(len(table)),
+             "outcome": summary["outcome"], "drilling_time_s": summary["drilling_time_s"]}
+    if variation:
+        entry["variation"] = variation
+    return entry
 
 
-def _recorded_entries(
-    out_dir: Path, kind: str, mode: str, max_time_s: float, overrides: tuple[str, ...]
-) -> dict[int, dict]:
+def _recorded_entries(out_dir: Path, kind: str, settings_now: dict) -> dict[int, dict]:
     """The trials an earlier run already recorded into ``out_dir`` with the same settings
     (by trial number), whose tables are on disk: a longer or interrupted recording
     resumes instead of starting over."""
@@ -150,9 +179,9 @@ def _recorded_entries(
         return {}
     index = json.loads(path.read_text())
     settings = index.get("recorded_with", {})
-    if (index.get("kind") != kind or settings.get("mode") != mode
-            or settings.get("max_time_s") != max_time_s
-            or list(settings.get("overrides", [])) != list(overrides)):
+    # Every setting but the count and the first seed (entries are matched by seed).
+    keys = [key for key in settings_now if key not in ("trials", "first_seed")]
+    if index.get("kind") != kind or any(settings.get(key) != settings_now[key] for key in keys):
         return {}
     return {entry["trial"]: entry for entry in index.get("trials", [])
             if (out_dir / entry["file"]).is_file()}
@@ -168,9 +197,12 @@ def record_force_dataset(
     workers: int = 2,
     progress: bool = True,
     overrides: tuple[str, ...] = (),
+    vary_v_z: tuple[float, float] | None = None,
+    vary_exponent: tuple[float, float] | None = None,
 ) -> dict:
     """Records ``trials`` seeded trials of ``kind`` into ``out_dir`` (module docstring);
-    ``overrides`` (scenario ``key=value``) apply to every trial. Trials an earlier run
+    ``overrides`` (scenario ``key=value``) apply to every trial, ``vary_v_z`` (m/s) and
+    ``vary_exponent`` draw a nominal v_z and an oracle exponent per trial. Trials an earlier run
     with the same settings left in ``out_dir`` are kept, not recorded again. Returns the
     index (also written to ``out_dir/index.json``)."""
     from craniodrill.diagrams.dataset import run_trial_jobs, split_of_trials
@@ -185,17 +217,32 @@ def record_force_dataset(
         raise ValueError(f"dataset: max_time_s must be positive, got {max_time_s}")
     if workers < 1:
         raise ValueError(f"dataset: --workers must be at least 1, got {workers}")
+    if vary_v_z is not None and not all(v < 0 for v in vary_v_z):
+        raise ValueError(f"dataset: --vary-speed must be two positive descent speeds, "
+                         f"got {[-1e6 * v for v in vary_v_z]} um/s")
+    if vary_exponent is not None:
+        if mode != "oracle":
+            raise ValueError("dataset: --vary-exponent needs --mode oracle (it bends the "
+                             "oracle's reading)")
+        if not all(e > 0 for e in vary_exponent):
+            raise ValueError(f"dataset: --vary-exponent must be two positive exponents, "
+                             f"got {list(vary_exponent)}")
     out_dir = Path(out_dir)
     (out_dir / "trials").mkdir(parents=True, exist_ok=True)
     splits = split_of_trials(trials, first_seed)
     # With several workers, each trial takes one core (the image network in the loop).
     threads = SIDE_BY_SIDE_OVERRIDES if workers > 1 else ()
     extra = (*threads, *overrides)
-    recorded = _recorded_entries(out_dir, kind, mode, max_time_s, overrides)
-    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra)
-            for t in range(trials) if recorded.get(t, {}).get("seed") != first_seed + t]
     settings = {"trials": trials, "first_seed": first_seed, "mode": mode,
                 "max_time_s": max_time_s, "overrides": list(overrides)}
+    if vary_v_z is not None:
+        settings["vary_v_z"] = [float(v) for v in vary_v_z]
+    if vary_exponent is not None:
+        settings["vary_exponent"] = [float(e) for e in vary_exponent]
+    recorded = _recorded_entries(out_dir, kind, settings)
+    jobs = [(kind, first_seed + t, t, splits[t], str(out_dir), mode, max_time_s, extra,
+             trial_variation(first_seed + t, vary_v_z, vary_exponent))
+            for t in range(trials) if recorded.get(t, {}).get("seed") != first_seed + t]
 
     def write_index(new_entries: list[dict]) -> dict:
         done = {entry["trial"] for entry in new_entries}

@@ -40,6 +40,10 @@ class PerceptionConfig:
     camera: CameraConfig = dc.field(default_factory=CameraConfig)
     # Render camera frames in oracle mode too (datasets; costs ~7 ms a frame).
     camera_in_oracle: bool = False
+    # Oracle mode, force datasets only: the oracle reports truth ** oracle_exponent (1:
+    # the truth), so the feed at a given truth differs between trials
+    # (systems/oracle_completion.py).
+    oracle_exponent: float = 1.0
     # The image network's checkpoint ("": the shipped models/image_net_<kind>.pt).
     image_weights: str = ""
     # Torch threads of the network in the loop, set around each frame and restored after

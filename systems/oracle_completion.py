@@ -8,6 +8,12 @@ What the camera would see: the m points of the progress bar (every n/m-th trajec
 point), refreshed at the camera rate; points whose xy distance to the drill tip is below
 ``occlusion_radius`` are hidden under the drill and keep their last seen value; the
 progress bar never decreases (paper Sec. III-A).
+
+``exponent`` (force datasets only; 1 in every controller) reports ``truth ** exponent``
+instead: above 1 it reads the middle of the scale low, below 1 high, and 0 and 1 stay
+exact. A force dataset draws it per trial so that the planner's feed at a given truth,
+``(1 - c) v_z``, differs between trials and the force network cannot learn the truth
+from the feed alone (``diagrams/force_dataset.py``).
 """
 
 import numpy as np
@@ -60,8 +66,12 @@ class OracleCompletion(LeafSystem):
         m: int,
         rate_hz: float,
         occlusion_radius: float,
+        exponent: float = 1.0,
     ):
         super().__init__()
+        if not exponent > 0:
+            raise ValueError(f"perception.oracle_exponent must be positive, got {exponent}")
+        self._exponent = float(exponent)
         n = len(points_xy)
         progress_bar_indices(n, m)  # refuses an n that is not a multiple of m
         # The same indices as a slice: sampling the truth with it copies nothing.
@@ -80,6 +90,8 @@ class OracleCompletion(LeafSystem):
 
     def _update(self, context, discrete_state) -> None:
         seen = self._truth.Eval(context)[self._bar]
+        if self._exponent != 1.0:
+            seen = np.maximum(seen, 0.0) ** self._exponent
         tip_x, tip_y, _ = self._tip_pose.Eval(context).translation().tolist()
         # occluded(bar points, tip xy, radius) on the stored coordinates.
         hidden = np.hypot(self._bar_x - tip_x, self._bar_y - tip_y) < self._occlusion_radius

@@ -184,3 +184,14 @@ def test_evaluate_force_keeps_the_fit_of_weights_from_another_dataset(tmp_path):
          str(weights), "--out", str(tmp_path / "e_own"))
     assert fit()[0]["split"] == "test" and f"--data {own} " in fit()[1]
     assert json.loads((tmp_path / "e_own" / "force_eval.json").read_text())["acc_fit_written"]
+
+
+def test_reproduce_command_of_a_varied_force_recording(tmp_path):
+    from craniodrill.diagrams.cli import _dataset_command
+
+    folder = _tiny_force_dataset(tmp_path / "v", 0, {
+        "trials": 3, "first_seed": 0, "mode": "oracle", "max_time_s": 600.0, "overrides": [],
+        "vary_v_z": [-3e-6, -9e-6], "vary_exponent": [0.6, 1.7]})
+    assert _dataset_command(folder, "force") == (
+        f"craniodrill dataset force --kind egg --trials 3 --first-seed 0 --mode oracle "
+        f"--max-time 600.0 --out {folder} --vary-speed 3 9 --vary-exponent 0.6 1.7")

@@ -9,7 +9,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from craniodrill.diagrams.force_dataset import record_force_dataset
+from craniodrill.diagrams.force_dataset import record_force_dataset, trial_variation
 from craniodrill.systems.force_completion import (
     ForceCompletion,
     ForceFeatureWindow,
@@ -177,3 +177,33 @@ def test_record_force_dataset_rejects_bad_arguments(tmp_path: Path):
         arguments = {"kind": "egg", "trials": 1, "out_dir": tmp_path, **kwargs}
         with pytest.raises(ValueError, match=name):
             record_force_dataset(**arguments)
+
+
+def test_trial_variation_is_seeded_and_in_range():
+    draws = [trial_variation(seed, (-9e-6, -3e-6), (0.6, 1.7)) for seed in range(200)]
+    assert draws[7] == trial_variation(7, (-3e-6, -9e-6), (1.7, 0.6))  # order-free ranges
+    v_z = np.array([d["planner.v_z"] for d in draws])
+    exponent = np.array([d["perception.oracle_exponent"] for d in draws])
+    assert np.all((v_z >= -9e-6) & (v_z <= -3e-6)) and np.all((exponent >= 0.6) & (exponent <= 1.7))
+    # Spread over the ranges (uniform; log-uniform: as many below 1 as log(1/0.6)/log(1.7/0.6)).
+    assert v_z.std() > 1e-6 and 0.35 < np.mean(exponent < 1.0) < 0.65
+    assert trial_variation(7, None, (0.6, 1.7)).keys() == {"perception.oracle_exponent"}
+    assert trial_variation(7, None, None) == {}
+
+
+def test_varied_recording_stores_each_trials_draw_and_drives_with_it(tmp_path: Path):
+    index = record_force_dataset("egg", 1, tmp_path, mode="oracle", max_time_s=2.0, workers=1,
+                                 progress=False, vary_v_z=(-9e-6, -3e-6),
+                                 vary_exponent=(0.6, 1.7))
+    entry = index["trials"][0]
+    assert entry["variation"] == trial_variation(2000, (-9e-6, -3e-6), (0.6, 1.7))
+    assert index["recorded_with"]["vary_v_z"] == [-9e-6, -3e-6]
+    # Another range is another recording: the trial is recorded again, with its new draw.
+    again = record_force_dataset("egg", 1, tmp_path, mode="oracle", max_time_s=2.0, workers=1,
+                                 progress=False, vary_v_z=(-5e-6, -4e-6))
+    assert again["trials"][0]["variation"] == trial_variation(2000, (-5e-6, -4e-6), None)
+    for kwargs, message in (({"vary_v_z": (-9e-6, 3e-6)}, "vary-speed"),
+                            ({"vary_exponent": (0.5, 2.0), "mode": "image"}, "--mode oracle"),
+                            ({"vary_exponent": (0.0, 2.0), "mode": "oracle"}, "positive")):
+        with pytest.raises(ValueError, match=message):
+            record_force_dataset("egg", 1, tmp_path, **kwargs)

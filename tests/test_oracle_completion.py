@@ -47,3 +47,17 @@ def test_system_samples_truth_and_hides_points_under_the_drill():
     # they keep their initial zero.
     expected[[0, 1, 2, 30, 31]] = 0.0
     np.testing.assert_allclose(c, expected)
+
+
+def test_exponent_bends_the_middle_and_keeps_zero_and_one():
+    points = circle_points_xy(np.zeros(2), 0.008, 320)
+    oracle = OracleCompletion(points, m=32, rate_hz=10.0, occlusion_radius=0.0, exponent=2.0)
+    context = oracle.CreateDefaultContext()
+    truth = np.linspace(0, 1, 320)
+    oracle.GetInputPort("completion_true").FixValue(context, truth)
+    oracle.GetInputPort("tip_pose").FixValue(context, RigidTransform([0.0, 0.0, 0.1]))
+    Simulator(oracle, context).AdvanceTo(0.05)
+    c = oracle.GetOutputPort("c_image").Eval(context)
+    np.testing.assert_allclose(c, truth[::10] ** 2)
+    with pytest.raises(ValueError, match="oracle_exponent"):
+        OracleCompletion(points, m=32, rate_hz=10.0, occlusion_radius=0.0, exponent=0.0)
