@@ -273,6 +273,11 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+# Number keys that must be positive (checked when the scenario is read, so a bad value is
+# a one-line error naming the key, not a failure while the diagram is built).
+POSITIVE: frozenset[str] = frozenset({"perception.oracle_exponent"})
+
+
 # Defaults that depend on the specimen kind, by section: applied to every key a scenario
 # does not set itself, so `--set specimen.kind=mouse` gives a plausible skull (DESIGN.md
 # ranges) and the planner settings that suit it.
@@ -443,6 +448,8 @@ def _check_value(field_type: Any, value: Any, path: str, source: str) -> None:
     elif field_type is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             fail()
+        if path in POSITIVE and not value > 0:
+            fail("a positive number")
     elif field_type is str:
         if not isinstance(value, str):
             fail()

@@ -49,6 +49,8 @@ def test_file_then_overrides(tmp_path):
         ("planner: {plane_fit: 3}\n", "s.yaml: key 'planner.plane_fit' expects true or false"),
         ("specimen: {thickness_mm: [0.3, x]}\n", "key 'specimen.thickness_mm[1]' expects a number"),
         ("specimen: {kind: cat}\n", "key 'specimen.kind' expects one of egg, mouse, got 'cat'"),
+        ("perception: {oracle_exponent: 0}\n",
+         "key 'perception.oracle_exponent' expects a positive number, got 0"),
         ("planner: 3\n", "key 'planner' expects a mapping, got 3"),
         ("- 1\n", "the top level must be a mapping"),
         ("a: [\n", "not valid YAML (line"),
