@@ -191,7 +191,7 @@ def test_trial_variation_is_seeded_and_in_range():
     assert trial_variation(7, None, None) == {}
 
 
-def test_varied_recording_stores_each_trials_draw_and_drives_with_it(tmp_path: Path):
+def test_varied_recording_stores_each_trials_draw_and_a_new_range_records_again(tmp_path: Path):
     index = record_force_dataset("egg", 1, tmp_path, mode="oracle", max_time_s=2.0, workers=1,
                                  progress=False, vary_v_z=(-9e-6, -3e-6),
                                  vary_exponent=(0.6, 1.7))
