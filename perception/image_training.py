@@ -21,7 +21,9 @@ Losses: objectness BCE on every frame; on frames with a box, L1 + GIoU of the no
 box, L1 of the completion (sigmoid) over non-drill target pixels, BCE of the drill logit,
 and a co-training BCE of the dense 1/8 drilled / drill cells. AdamW with a short warm-up
 and cosine decay over the steps; a time limit shortens the planned steps (re-planned from
-the measured step time), so it ends the schedule rather than cutting it.
+the measured step time), so it ends the schedule rather than cutting it. Optional: an
+exponential moving average of the weights (``ema_decay``) and a bf16 forward pass
+(``autocast_bf16``), both off by default.
 """
 
 import hashlib
@@ -80,6 +82,16 @@ class ImageTrainingConfig:
     threads: int = 1  # torch threads of the optimisation (the second core augments)
     workers: int = 1  # DataLoader worker processes (0: augment in the training process)
     fps_threads: int = 2  # torch threads of the FPS measurement on the val split
+    # 1, per-step decay of an exponential moving average of the weights and BatchNorm
+    # statistics (torch.optim.swa_utils); the checkpoint then holds the average. 0: off.
+    ema_decay: float = 0.0
+    # Forward pass under torch.autocast("cpu", bfloat16): convolutions in bf16 (oneDNN),
+    # weights, optimiser and losses in float32. The deployed network runs in float32.
+    autocast_bf16: bool = False
+
+    def __post_init__(self):
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 CONFIG_SECTIONS = ("net", "annotation", "train")  # the prefixes of `train image --set`
@@ -351,6 +363,8 @@ def image_losses(
 ) -> dict[str, torch.Tensor]:
     """The weighted losses of one batch (``total`` is their sum)."""
     box, objectness, p3 = model.detect(batch["small"])
+    # Losses in float32 also under bf16 autocast (.float() is a no-op without it).
+    box, objectness = box.float(), objectness.float()
     losses = {
         "objectness": F.binary_cross_entropy_with_logits(objectness, batch["has_box"]),
     }
@@ -365,7 +379,7 @@ def image_losses(
         )
         logits = model.estimate_map(
             batch["crop"][positive], p3[positive], batch["crop_box"][positive]
-        )
+        ).float()
         target = batch["target"][positive]
         not_drill = 1.0 - target[:, 1]
         error = (torch.sigmoid(logits[:, 0]) - target[:, 0]).abs()
@@ -379,7 +393,7 @@ def image_losses(
         for key in ("box_l1", "box_giou", "completion", "drill"):
             losses[key] = zero
     losses["dense"] = config.weight_dense * F.binary_cross_entropy_with_logits(
-        model.dense(p3), batch["dense"]
+        model.dense(p3).float(), batch["dense"]
     )
     losses["total"] = sum(losses.values())
     return losses
@@ -452,9 +466,13 @@ def train_image_net(
             lr=train_config.learning_rate,
             weight_decay=train_config.weight_decay,
         )
+        average = make_weight_average(model, train_config.ema_decay)
         history = run_steps(
-            model, loader, optimiser, steps, time_limit_s, train_config, start, progress
+            model, loader, optimiser, steps, time_limit_s, train_config, start, progress,
+            average,
         )
+        if average is not None:
+            model.load_state_dict(average.module.state_dict())
         model.eval()
         train_wall = time.perf_counter() - start
         metadata = {
@@ -496,6 +514,20 @@ def train_image_net(
         torch.set_num_threads(previous_threads)
 
 
+def make_weight_average(
+    model: ImageCompletionNet, decay: float
+) -> torch.optim.swa_utils.AveragedModel | None:
+    """An exponential moving average of ``model``'s parameters and buffers (the BatchNorm
+    statistics), updated after every step by :func:`run_steps`; None when ``decay`` is 0."""
+    if decay <= 0.0:
+        return None
+    return torch.optim.swa_utils.AveragedModel(
+        model,
+        multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
+        use_buffers=True,
+    )
+
+
 def run_steps(
     model: ImageCompletionNet,
     loader: torch.utils.data.DataLoader,
@@ -505,6 +537,7 @@ def run_steps(
     config: ImageTrainingConfig,
     start: float,
     progress: bool,
+    average: torch.optim.swa_utils.AveragedModel | None = None,
 ) -> list[dict]:
     """The optimisation loop; returns mean losses per 1/50 of the run.
 
@@ -531,10 +564,13 @@ def run_steps(
                 group["lr"] = config.learning_rate * learning_rate_factor(
                     step / planned, config.warmup_fraction
                 )
-            losses = image_losses(model, batch, config)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.autocast_bf16):
+                losses = image_losses(model, batch, config)
             optimiser.zero_grad(set_to_none=True)
             losses["total"].backward()
             optimiser.step()
+            if average is not None:
+                average.update_parameters(model)
             step += 1
             count += 1
             for key, value in losses.items():

@@ -444,6 +444,52 @@ def test_training_is_reproducible_with_a_worker_process(dataset, tmp_path):
     assert [h["total"] for h in runs[0]] == [h["total"] for h in runs[1]]
 
 
+def test_weight_average_is_the_exponential_average_of_the_steps(dataset, tmp_path):
+    """With ``ema_decay`` the checkpoint holds the EMA of the weights and the BatchNorm
+    statistics: its first update copies the weights, each later one moves them by
+    (1 - decay) towards the step's. The first step is the same in a 1- and a 2-step run
+    (same batch, learning-rate factor at progress 0), so the 2-step average is known."""
+
+    def weights(steps: int, decay: float) -> dict[str, torch.Tensor]:
+        path = tmp_path / f"s{steps}_d{decay}.pt"
+        train_image_net(
+            dataset, path, steps=steps, seed=3, batch_size=4, net_config=SMALL,
+            train_config=replace(NO_AUGMENTATION, ema_decay=decay),
+            evaluate_val=False, progress=False,
+        )
+        return torch.load(path, weights_only=True)["state_dict"]
+
+    first, second, averaged = weights(1, 0.0), weights(2, 0.0), weights(2, 0.75)
+    floating = [k for k, v in first.items() if v.is_floating_point()]
+    moved = [k for k in floating if not torch.equal(first[k], second[k])]
+    assert len(moved) > len(floating) // 2  # the second step changed the weights
+    for key in floating:
+        torch.testing.assert_close(
+            averaged[key], 0.75 * first[key] + 0.25 * second[key], rtol=1e-5, atol=1e-6
+        )
+
+
+def test_bf16_autocast_trains_and_keeps_float32_weights(dataset, tmp_path):
+    path = tmp_path / "bf16.pt"
+    metadata = train_image_net(
+        dataset, path, steps=30, seed=0, batch_size=4, net_config=SMALL,
+        train_config=replace(NO_AUGMENTATION, autocast_bf16=True),
+        evaluate_val=False, progress=False,
+    )
+    history = metadata["history"]
+    assert history[-1]["total"] < history[0]["total"]
+    state = torch.load(path, weights_only=True)["state_dict"]
+    assert {v.dtype for v in state.values() if v.is_floating_point()} == {torch.float32}
+    assert metadata["train_config"]["autocast_bf16"] is True
+
+
+def test_a_bad_weight_average_decay_is_refused():
+    with pytest.raises(ValueError, match="ema_decay"):
+        ImageTrainingConfig(ema_decay=1.0)
+    with pytest.raises(ValueError, match="ema_decay"):
+        apply_config_overrides(["train.ema_decay=-0.1"])
+
+
 def test_checkpoint_round_trip_gives_identical_outputs(trained, dataset):
     path, metadata = trained
     model = load_image_net(path)
