@@ -24,6 +24,10 @@ MAPE_BAR = {"egg": 15.0, "mouse": 24.0}
 # test-split values (egg 94, mouse 70; the paper's mouse images were harder too).
 AP50_BAR = {"egg": 85.0, "mouse": 55.0}
 HELD_OUT_SEED = {"egg": 9000, "mouse": 9001}
+# Every shipped image network: the default of each kind and the mouse network trained in
+# bf16 (better mAP, worse in the full-system loop, so not the default: README).
+SHIPPED = [("egg", "image_net_egg"), ("mouse", "image_net_mouse"),
+           ("mouse", "image_net_mouse_bf16")]
 
 
 def _record(kind: str, folder: str) -> str:
@@ -42,12 +46,12 @@ def held_out(tmp_path_factory) -> dict[str, Path]:
         return {kind: Path(future.result()) for kind, future in done.items()}
 
 
-@pytest.mark.parametrize("kind", sorted(MAPE_BAR))
-def test_shipped_weights_load_with_their_metadata(kind):
+@pytest.mark.parametrize(("kind", "name"), SHIPPED)
+def test_shipped_weights_load_with_their_metadata(kind, name):
     from craniodrill.perception.image_net import parameter_bytes
     from craniodrill.perception.image_training import load_image_net
 
-    path = Path(MODELS_DIR) / f"image_net_{kind}.pt"
+    path = Path(MODELS_DIR) / f"{name}.pt"
     assert path.stat().st_size <= 10e6
     model = load_image_net(path)
     assert parameter_bytes(model) <= 10e6
@@ -57,16 +61,17 @@ def test_shipped_weights_load_with_their_metadata(kind):
     assert len(metadata["normalisation"]["mean"]) == 3
     assert metadata["dataset_hash"] and metadata["command_line"]
     assert metadata["val_metrics"]["mape"]["original"] <= MAPE_BAR[kind]
-    card = json.loads((Path(MODELS_DIR) / f"image_net_{kind}.json").read_text())
+    card = json.loads((Path(MODELS_DIR) / f"{name}.json").read_text())
     assert card["dataset_hash"] == metadata["dataset_hash"]
+    assert card["steps_done"] == metadata["steps_done"]
 
 
-@pytest.mark.parametrize("kind", sorted(MAPE_BAR))
-def test_shipped_weights_beat_the_mape_bar_on_held_out_trials(held_out, kind):
+@pytest.mark.parametrize(("kind", "name"), SHIPPED)
+def test_shipped_weights_beat_the_mape_bar_on_held_out_trials(held_out, kind, name):
     from craniodrill.perception.image_metrics import evaluate
     from craniodrill.perception.image_training import load_image_net
 
-    model = load_image_net(Path(MODELS_DIR) / f"image_net_{kind}.pt")
+    model = load_image_net(Path(MODELS_DIR) / f"{name}.pt")
     index = json.loads((held_out[kind] / "index.json").read_text())
     assert len(index["frames"]) >= 10
     result = evaluate(model, held_out[kind], split="train", blur_kernels=(0, 5), fps_repeats=5)
