@@ -290,7 +290,11 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         # (README, Experiments), and untouched points moved onto it meet uncut bone at
         # depth (force-limit stops). Over half the ring the fit's residual shows whether
         # the ring is planar (plane_fit_max_residual), so the plane waits for that.
-        "planner": {"plane_fit_min_arc": math.pi},
+        # The mouse network reads points near cut-through high (bone thins without the
+        # egg's clear membrane), so the criterion at 80 % of the ring fired with 38-81 %
+        # of it through; at 90 % the full system succeeds on 13/20 and 14/20 mice (seeds
+        # 0-19 / 20-39) against 7/20 and 9/20, the oracle on 20/20 (README, Experiments).
+        "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.9},
     },
 }
 

@@ -121,6 +121,13 @@ def test_mouse_plane_waits_for_half_the_ring_unless_set(tmp_path):
     assert load_scenario(path).planner.plane_fit_min_arc == 1.5  # a file's own value stays
 
 
+def test_mouse_stops_later_unless_set():
+    assert load_scenario().planner.stop_fraction == 0.8  # eggs: the paper's 80 %
+    assert load_scenario(overrides=["specimen.kind=mouse"]).planner.stop_fraction == 0.9
+    own = load_scenario(overrides=["specimen.kind=mouse", "planner.stop_fraction=0.8"])
+    assert own.planner.stop_fraction == 0.8
+
+
 def test_plane_fit_touch_level_follows_the_estimate_unless_set():
     def level(*overrides: str) -> float:
         return touch_level_for(load_scenario(overrides=list(overrides)))

@@ -24,10 +24,10 @@ MAPE_BAR = {"egg": 15.0, "mouse": 24.0}
 # test-split values (egg 94, mouse 70; the paper's mouse images were harder too).
 AP50_BAR = {"egg": 85.0, "mouse": 55.0}
 HELD_OUT_SEED = {"egg": 9000, "mouse": 9001}
-# Every shipped image network: the default of each kind and the mouse network trained in
-# bf16 (better mAP, worse in the full-system loop, so not the default: README).
+# Every shipped image network: the default of each kind and the former mouse default,
+# trained in float32 (README, The mouse network in bf16).
 SHIPPED = [("egg", "image_net_egg"), ("mouse", "image_net_mouse"),
-           ("mouse", "image_net_mouse_bf16")]
+           ("mouse", "image_net_mouse_fp32")]
 
 
 def _record(kind: str, folder: str) -> str:
