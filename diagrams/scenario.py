@@ -292,9 +292,10 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         # the ring is planar (plane_fit_max_residual), so the plane waits for that.
         # The mouse network reads points near cut-through high (bone thins without the
         # egg's clear membrane), so the criterion at 80 % of the ring fired with 38-81 %
-        # of it through; at 90 % the full system succeeds on 13/20 and 14/20 mice (seeds
-        # 0-19 / 20-39) against 7/20 and 9/20, the oracle on 20/20 (README, Experiments).
-        "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.9},
+        # of it through; at 95 % the full system succeeds on 14/20 and 15/20 mice (seeds
+        # 0-19 / 20-39) against 7/20 and 9/20 at 80 %, the oracle on 20/20 (README, The
+        # mouse network in bf16).
+        "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.95},
     },
 }
 

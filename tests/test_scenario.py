@@ -123,7 +123,7 @@ def test_mouse_plane_waits_for_half_the_ring_unless_set(tmp_path):
 
 def test_mouse_stops_later_unless_set():
     assert load_scenario().planner.stop_fraction == 0.8  # eggs: the paper's 80 %
-    assert load_scenario(overrides=["specimen.kind=mouse"]).planner.stop_fraction == 0.9
+    assert load_scenario(overrides=["specimen.kind=mouse"]).planner.stop_fraction == 0.95
     own = load_scenario(overrides=["specimen.kind=mouse", "planner.stop_fraction=0.8"])
     assert own.planner.stop_fraction == 0.8
 
