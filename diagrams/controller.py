@@ -3,7 +3,9 @@
 ``add_controller(builder, scenario, sources, start)`` adds every block to any
 DiagramBuilder, each under its DESIGN.md name (``image_completion``, ``force_completion``
 (``perception.mode: image_force`` only), ``fusion``, ``plane_fit``, ``z_planner``,
-``spline``, ``ik``, ``supervisor``), and connects them by port name.
+``spline``, ``ik``, ``supervisor``; and ``breakthrough`` where
+``planner.breakthrough_ratio`` resolves above 0: by default eggs in ``image_force``),
+and connects them by port name.
 ``sources`` maps the signals the controller reads to output ports of whatever
 is outside it — the simulated or the hardware station and, in simulation, the world:
 
@@ -35,12 +37,14 @@ from pydrake.systems.primitives import ConstantVectorSource
 from craniodrill.diagrams.scenario import (
     Scenario,
     ScenarioError,
+    breakthrough_ratio_for,
     max_residual_for,
     touch_level_for,
 )
 from craniodrill.diagrams.workcell import make_arm_plant, nominal_apex, solve_retract_posture
 from craniodrill.diagrams.world import camera_pose
 from craniodrill.models import MODELS_DIR
+from craniodrill.systems.breakthrough import Breakthrough, BreakthroughRule
 from craniodrill.systems.fusion import Fusion, force_weights
 from craniodrill.systems.ik import Ik
 from craniodrill.systems.oracle_completion import OracleCompletion
@@ -50,8 +54,8 @@ from craniodrill.systems.supervisor import Supervisor
 from craniodrill.systems.z_planner import ZPlanner
 
 BLOCKS = (
-    "image_completion", "force_completion", "fusion", "plane_fit", "z_planner", "spline", "ik",
-    "supervisor",
+    "image_completion", "force_completion", "fusion", "breakthrough", "plane_fit", "z_planner",
+    "spline", "ik", "supervisor",
 )
 
 
@@ -215,6 +219,22 @@ def make_fusion(scenario: Scenario, force_model=None, offset_s: float = 0.0) -> 
     )
 
 
+def make_breakthrough(scenario: Scenario, offset_s: float = 0.0) -> System:
+    """``breakthrough`` with the scenario's thresholds (``planner.breakthrough_*``)."""
+    planner = scenario.planner
+    ratio = breakthrough_ratio_for(scenario)
+    try:
+        rule = BreakthroughRule(ratio=ratio if ratio > 0 else 0.5,
+                                min_descent=planner.breakthrough_min_descent,
+                                min_completion=planner.breakthrough_min_completion,
+                                period_s=planner.period_s,
+                                fill_gap=planner.breakthrough_fill_gap)
+    except ValueError as error:
+        raise ScenarioError(str(error)) from None
+    return Breakthrough(planner.n, np.asarray(planner.center, dtype=float), planner.rate_hz,
+                        rule, offset_s=offset_s)
+
+
 def add_controller(
     builder: DiagramBuilder,
     scenario: Scenario,
@@ -287,6 +307,11 @@ def add_controller(
             offset_s=offset["plane_fit"],
         ),
     )
+    breakthrough_ratio = breakthrough_ratio_for(scenario)
+    breakthrough = (
+        block("breakthrough", lambda: make_breakthrough(scenario, offset["z_planner"]))
+        if breakthrough_ratio > 0 or "breakthrough" in replace else None
+    )
     z_planner = block(
         "z_planner",
         lambda: ZPlanner(
@@ -294,6 +319,7 @@ def add_controller(
             max_slope=planner.max_neighbour_slope,
             spacing=np.pi * planner.diameter / planner.n,
             offset_s=offset["z_planner"],
+            with_hold=breakthrough is not None,
         ),
     )
     spline = block(
@@ -344,6 +370,13 @@ def add_controller(
     connect(z_planner.GetOutputPort("z_points"), plane_fit, "z_points")
     connect(fusion.GetOutputPort("c"), z_planner, "c")
     connect(plane_fit.GetOutputPort("o_z"), z_planner, "o_z")
+    if breakthrough is not None:
+        connect(external("force_sensor.force"), breakthrough, "force")
+        connect(external("force_sensor.tool_pose" if "force_sensor.tool_pose" in sources
+                         else "arm.tool_pose"), breakthrough, "tip_pose")
+        connect(z_planner.GetOutputPort("z_points"), breakthrough, "z_points")
+        connect(fusion.GetOutputPort("c"), breakthrough, "c")
+        connect(breakthrough.GetOutputPort("through"), z_planner, "hold")
     connect(z_planner.GetOutputPort("z_points"), spline, "z_points")
     connect(external("arm.position_measured"), ik, "q")
     connect(spline.GetOutputPort("tip_trajectory"), ik, "tip_trajectory")
@@ -365,7 +398,9 @@ def add_controller(
     systems = {
         "image_completion": image_completion,
         **({"force_completion": force_completion} if force_completion is not None else {}),
-        "fusion": fusion, "plane_fit": plane_fit,
+        "fusion": fusion,
+        **({"breakthrough": breakthrough} if breakthrough is not None else {}),
+        "plane_fit": plane_fit,
         "z_planner": z_planner, "spline": spline, "ik": ik, "supervisor": supervisor,
     }
     periods = {"fusion": 1.0 / planner.rate_hz, "z_planner": 1.0 / planner.rate_hz,

@@ -132,6 +132,17 @@ class PlannerConfig:
     # along the circle; 0: no limit): the tip plunges at the slope times its speed along
     # the circle (systems/z_planner.py). The specimen's own slopes stay below about 0.2.
     max_neighbour_slope: float = 0.5
+    # A point whose thrust per unit of planned descent falls below this fraction of its
+    # own peak is through and is not lowered further (systems/breakthrough.py); 0: off.
+    # Negative: breakthrough_ratio_for(mode, kind): 0.5 with the force fused in (egg),
+    # off for the oracle, the image alone and mice (KIND_DEFAULTS).
+    breakthrough_ratio: float = -1.0
+    # ... counting only a descent since the previous pass of at least this, m ...
+    breakthrough_min_descent: float = 4.0e-6
+    # ... at points the estimate reads at least this cut, 1; and up to this many points
+    # between two through points are held too (the burr there presses what they opened).
+    breakthrough_min_completion: float = 0.7
+    breakthrough_fill_gap: int = 3
 
 
 @dc.dataclass
@@ -262,6 +273,19 @@ def max_residual_for(scenario: Scenario) -> float:
                             scenario)
 
 
+# breakthrough_ratio < 0 resolves per mode: on (0.5) where the force is in the loop. On
+# the egg full-system sweeps' logs it flags points through a pass or more before the image
+# reads them cut (README, A breakthrough hold); the oracle reads the truth itself, and the
+# image-only mode is the paper's setting without force. Mice: off (KIND_DEFAULTS).
+BREAKTHROUGH_RATIO_BY_MODE: dict[str, float] = {"oracle": 0.0, "image": 0.0, "image_force": 0.5}
+
+
+def breakthrough_ratio_for(scenario: Scenario) -> float:
+    """``planner.breakthrough_ratio``, or the mode's default when it is negative; 0 is off."""
+    return _or_mode_default(scenario.planner.breakthrough_ratio, BREAKTHROUGH_RATIO_BY_MODE,
+                            scenario)
+
+
 # Keys whose values come from a fixed set.
 CHOICES: dict[str, tuple[str, ...]] = {
     "specimen.kind": ("egg", "mouse"),
@@ -295,7 +319,11 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         # of it through; at 95 % the full system succeeds on 14/20 and 15/20 mice (seeds
         # 0-19 / 20-39) against 7/20 and 9/20 at 80 %, the oracle on 20/20 (README, The
         # mouse network in bf16).
-        "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.95},
+        # The breakthrough hold is off: the dura lies under sutures and bleeding bone,
+        # where the thrust per unit of descent also falls at points far from through
+        # (on the mouse sweeps' logs 172 of 1353 flags at true completion below 0.7).
+        "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.95,
+                    "breakthrough_ratio": 0.0},
     },
 }
 

@@ -166,6 +166,8 @@ def add_signal_logs(builder, scenario, station, controller, log_path, world=None
     if "force_completion" in controller.systems:
         for port in ("c_force", "c_force_valid", "drill_index"):
             slow[port] = controller["force_completion"].GetOutputPort(port)
+    if "breakthrough" in controller.systems:  # the points the force showed through
+        slow["through"] = controller["breakthrough"].GetOutputPort("through")
     for name, signals, rate in (("signal_logger", fast, FAST_LOG_HZ),
                                 ("profile_logger", slow, SLOW_LOG_HZ)):
         logger = builder.AddNamedSystem(

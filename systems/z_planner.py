@@ -41,6 +41,13 @@ def damper_step(z: np.ndarray, c: np.ndarray, o_z: np.ndarray, v_z: float, T: fl
     return np.asarray(z, dtype=float) + (1.0 - completion) * v_z * T + offsets
 
 
+def hold_points(z: np.ndarray, z_new: np.ndarray, hold: np.ndarray) -> np.ndarray:
+    """``z_new`` where ``hold`` < 0.5, else no lower than ``z`` (a held point may still
+    rise, e.g. for the slope limit or a plane offset upwards), m."""
+    held = np.asarray(hold, dtype=float) >= 0.5
+    return np.where(held, np.maximum(z_new, z), z_new)
+
+
 def limit_neighbour_slope(z: np.ndarray, max_step: float) -> np.ndarray:
     """The lowest heights >= ``z`` whose neighbours differ by at most ``max_step``, m.
 
@@ -68,11 +75,14 @@ class ZPlanner(LeafSystem):
         input_ports:
         - c
         - o_z
+        - hold (only with_hold)
         output_ports:
         - z_points
 
     - ``c`` (n, dimensionless in [0, 1]): drilling completion level per point.
     - ``o_z`` (n, m): plane-fitting offsets (zeros when plane fitting is off).
+    - ``hold`` (n, 0 or 1; declared when ``with_hold``): points at 0.5 or more are never
+      lowered (``breakthrough``'s ``through``: the force shows them cut through).
     - ``z_points`` (n, m): heights of the trajectory points in F_R (the discrete state).
 
     Every 1/rate_hz s (first at ``offset_s``) a periodic discrete update applies
@@ -92,6 +102,7 @@ class ZPlanner(LeafSystem):
         max_slope: float = 0.0,
         spacing: float = 0.0,
         offset_s: float = 0.0,
+        with_hold: bool = False,
     ):
         super().__init__()
         self._n = int(n)
@@ -100,6 +111,7 @@ class ZPlanner(LeafSystem):
         self._period_s = 1.0 / float(rate_hz)
         self._c = self.DeclareVectorInputPort("c", self._n)
         self._o_z = self.DeclareVectorInputPort("o_z", self._n)
+        self._hold = self.DeclareVectorInputPort("hold", self._n) if with_hold else None
         self._z_index = self.DeclareDiscreteState(self._heights(z_initial))
         self.DeclarePeriodicDiscreteUpdateEvent(self._period_s, offset_s, self._update)
         self.DeclareStateOutputPort("z_points", self._z_index)
@@ -124,6 +136,8 @@ class ZPlanner(LeafSystem):
         z_new = damper_step(
             z, self._c.Eval(context), self._o_z.Eval(context), self._v_z, self._period_s
         )
+        if self._hold is not None:
+            z_new = hold_points(z, z_new, self._hold.Eval(context))
         if self._max_step > 0:
             z_new = limit_neighbour_slope(z_new, self._max_step)
         discrete_state.set_value(self._z_index, z_new)

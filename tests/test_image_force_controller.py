@@ -70,6 +70,23 @@ def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
     np.testing.assert_array_equal(log["c_force"][1][-1], c_force)
     assert log["c_force_valid"][1][-1, 0] == 1.0 and log["c_force_valid"][1][0, 0] == 0.0
     assert log["drill_index"][1][-1, 0] == index
+    # The breakthrough hold (on for fused eggs): wired from the sensor and the planner
+    # into z_planner's hold, and logged; nothing is through 16.5 s in (no pass repeated).
+    breakthrough, z_planner = trial.controller["breakthrough"], trial.controller["z_planner"]
+    through = breakthrough.GetOutputPort("through").Eval(
+        breakthrough.GetMyContextFromRoot(root))
+    np.testing.assert_array_equal(
+        z_planner.GetInputPort("hold").Eval(z_planner.GetMyContextFromRoot(root)), through)
+    assert not through.any() and log["through"][1].shape == (samples, scenario.planner.n)
+
+
+def test_the_breakthrough_hold_is_left_out_where_it_is_off():
+    for overrides in (["perception.mode=image"], ["specimen.kind=mouse"],
+                      ["planner.breakthrough_ratio=0"]):
+        scenario = load_scenario(overrides=["simulation.progress=false", *overrides])
+        trial = build_trial(scenario)
+        assert "breakthrough" not in trial.controller.systems
+        assert not trial.controller["z_planner"].HasInputPort("hold")
 
 
 def test_image_force_needs_a_fitted_checkpoint(tmp_path: Path):
