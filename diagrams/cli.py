@@ -220,6 +220,11 @@ def _make_parser() -> argparse.ArgumentParser:
                              default=[], metavar="CHANNEL",
                              choices=("force_x", "force_y", "force_z", "x", "y", "z", "v_z"),
                              help="an input channel the network does not see (repeatable)")
+    train_force.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
+                             help="per-step decay of a moving average of the weights, which "
+                             "is validated and saved (0, the default: off)")
+    train_force.add_argument("--bf16", action="store_true",
+                             help="forward pass under bf16 autocast (the weights stay float32)")
 
     calibrate = commands.add_parser(
         "calibrate", help="fit a checkpoint's progress-bar calibration (val split or trials)"
@@ -595,7 +600,9 @@ def _train(args: argparse.Namespace) -> int:
 def _force_training_config(args: argparse.Namespace):
     from craniodrill.perception.force_lstm import ForceTrainingConfig
 
-    config = ForceTrainingConfig(top_weight=args.top_weight)
+    # A bad --ema-decay raises ValueError, which _train_force reports in one line.
+    config = ForceTrainingConfig(top_weight=args.top_weight, ema_decay=args.ema_decay,
+                                 autocast_bf16=args.bf16)
     if args.height_jitter is not None:
         config = dataclasses.replace(config, height_jitter_m=args.height_jitter)
     return config

@@ -139,6 +139,18 @@ class ForceTrainingConfig:
     # a real-time arm's measured height wiggles by a few um (the LCM emulator's did by
     # 1-4 um, which a network trained on a stepped simulation read as drilling), m
     height_jitter_m: float = 5e-6
+    # Per-step decay of an exponential moving average of the weights
+    # (torch.optim.swa_utils, as ``image_training``): model selection and the checkpoint
+    # then use the average. 0: off (the shipped weights before 2026-12-25), 1
+    ema_decay: float = 0.0
+    # Forward pass under torch.autocast("cpu", bfloat16) (oneDNN's bf16 LSTM and linear
+    # layers where the CPU has them); weights, optimiser and loss in float32, and the
+    # deployed network runs in float32, -
+    autocast_bf16: bool = False
+
+    def __post_init__(self):
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"train force --ema-decay: must be in [0, 1), got {self.ema_decay}")
 
 
 # -- windows -------------------------------------------------------------------------------
@@ -483,13 +495,17 @@ def learning_rate_factor(progress: float, warmup_fraction: float) -> float:
 
 def force_loss(
     model: ForceLstm, inputs: torch.Tensor, targets: torch.Tensor, beta: float,
-    top_weight: float = 0.0,
+    top_weight: float = 0.0, autocast_bf16: bool = False,
 ):
     """Smooth L1 between prediction and target: L1-like beyond the accuracy tolerance,
-    which is what acc(Δt) counts; weighted by 1 + top_weight * target."""
+    which is what acc(Δt) counts; weighted by 1 + top_weight * target. With
+    ``autocast_bf16`` the forward pass runs under bf16 autocast, the loss in float32."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
+        predicted = model(inputs)
+    predicted = predicted.float()
     if not top_weight:
-        return F.smooth_l1_loss(model(inputs), targets, beta=beta)
-    loss = F.smooth_l1_loss(model(inputs), targets, beta=beta, reduction="none")
+        return F.smooth_l1_loss(predicted, targets, beta=beta)
+    loss = F.smooth_l1_loss(predicted, targets, beta=beta, reduction="none")
     return ((1.0 + top_weight * targets) * loss).mean()
 
 
@@ -559,17 +575,26 @@ def train_force_lstm(
         optimiser = torch.optim.AdamW(model.parameters(), lr=train_config.learning_rate,
                                       weight_decay=train_config.weight_decay)
         best = {"loss": math.inf, "state": None, "step": 0, "metrics": None}
+        average = (torch.optim.swa_utils.AveragedModel(
+            model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(
+                train_config.ema_decay), use_buffers=True)
+            if train_config.ema_decay > 0 else None)
+
+        def selected() -> ForceLstm:
+            """What is validated and kept: the weight average when there is one."""
+            return average.module if average is not None else model
 
         def check_val(step: int) -> None:
             if not len(val_inputs):
                 return
-            model.eval()
-            metrics = val_metrics(model, val_inputs, val_targets, train_config.huber_beta,
+            candidate = selected()
+            candidate.eval()
+            metrics = val_metrics(candidate, val_inputs, val_targets, train_config.huber_beta,
                                   train_config.top_weight)
             model.train()
             if metrics["loss"] < best["loss"]:
                 best.update(loss=metrics["loss"], step=step, metrics=metrics,
-                            state={k: v.clone() for k, v in model.state_dict().items()})
+                            state={k: v.clone() for k, v in candidate.state_dict().items()})
 
         history: list[dict] = []
         planned, step, loop_start = steps, 0, time.perf_counter()
@@ -588,11 +613,14 @@ def train_force_lstm(
             inputs, targets = sampler.sample(batch_size)
             loss = force_loss(model, torch.as_tensor(inputs),
                               torch.as_tensor(targets, dtype=torch.float32),
-                              train_config.huber_beta, train_config.top_weight)
+                              train_config.huber_beta, train_config.top_weight,
+                              train_config.autocast_bf16)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
             optimiser.step()
+            if average is not None:
+                average.update_parameters(model)
             step += 1
             running += float(loss.detach())
             count += 1
@@ -614,6 +642,8 @@ def train_force_lstm(
         check_val(step)
         if best["state"] is not None:
             model.load_state_dict(best["state"])
+        elif average is not None:
+            model.load_state_dict(average.module.state_dict())
         model.eval()
         metadata = {
             "format": CHECKPOINT_FORMAT,

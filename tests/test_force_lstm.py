@@ -275,6 +275,36 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint(tmp_path: Path):
     assert again["history"] == history
 
 
+def test_the_weight_average_is_what_is_validated_and_saved(tmp_path: Path):
+    """With ``ema_decay`` the checkpoint holds the moving average of the weights: with no
+    val split (nothing to select) it is exactly the average the optimiser's steps give,
+    which differs from the last step's weights; a bf16 forward pass still trains."""
+    import torch
+
+    trials = [synthetic_trial(60, phase) for phase in (0.0, 1.0, 2.0)]
+    data = write_dataset(tmp_path / "data", trials, ["train", "train", "test"])
+    common = dict(steps=30, seed=0, batch_size=16, time_limit_s=None, config=TINY,
+                  progress=False)
+    plain = train_force_lstm(data, tmp_path / "plain.pt", train_config=ForceTrainingConfig(
+        learning_rate=1e-2, threads=1), **common)
+    averaged = train_force_lstm(data, tmp_path / "ema.pt", train_config=ForceTrainingConfig(
+        learning_rate=1e-2, threads=1, ema_decay=0.9), **common)
+    # The same seeded steps: the raw weights follow the same path either way.
+    assert averaged["history"] == plain["history"]
+    assert averaged["train_config"]["ema_decay"] == 0.9
+    last = load_force_lstm(tmp_path / "plain.pt").state_dict()
+    mean = load_force_lstm(tmp_path / "ema.pt").state_dict()
+    moved = [name for name in last if not torch.equal(last[name], mean[name])]
+    assert "lstm.weight_ih_l0" in moved
+    # The normalisation buffers are constants: their average is themselves.
+    assert torch.equal(last["input_mean"], mean["input_mean"])
+    with pytest.raises(ValueError, match="--ema-decay"):
+        ForceTrainingConfig(ema_decay=1.0)
+    bf16 = train_force_lstm(data, tmp_path / "bf16.pt", train_config=ForceTrainingConfig(
+        learning_rate=1e-2, threads=1, autocast_bf16=True), **{**common, "steps": 60})
+    assert bf16["history"][-1]["loss"] < bf16["history"][0]["loss"]
+
+
 def test_turn_aligned_head_reads_sample_k_for_output_k():
     import torch
 
