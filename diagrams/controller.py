@@ -222,9 +222,8 @@ def make_fusion(scenario: Scenario, force_model=None, offset_s: float = 0.0) -> 
 def make_breakthrough(scenario: Scenario, offset_s: float = 0.0) -> System:
     """``breakthrough`` with the scenario's thresholds (``planner.breakthrough_*``)."""
     planner = scenario.planner
-    ratio = breakthrough_ratio_for(scenario)
     try:
-        rule = BreakthroughRule(ratio=ratio if ratio > 0 else 0.5,
+        rule = BreakthroughRule(ratio=breakthrough_ratio_for(scenario),
                                 min_descent=planner.breakthrough_min_descent,
                                 min_completion=planner.breakthrough_min_completion,
                                 period_s=planner.period_s,

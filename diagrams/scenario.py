@@ -321,7 +321,8 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         # mouse network in bf16).
         # The breakthrough hold is off: the dura lies under sutures and bleeding bone,
         # where the thrust per unit of descent also falls at points far from through
-        # (on the mouse sweeps' logs 172 of 1353 flags at true completion below 0.7).
+        # (replayed on the mouse sweeps' logs: 260 of 1744 flags at true completion below 0.7,
+        # eggs 10 of 2290).
         "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.95,
                     "breakthrough_ratio": 0.0},
     },

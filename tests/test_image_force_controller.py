@@ -87,6 +87,10 @@ def test_the_breakthrough_hold_is_left_out_where_it_is_off():
         trial = build_trial(scenario)
         assert "breakthrough" not in trial.controller.systems
         assert not trial.controller["z_planner"].HasInputPort("hold")
+    # A ratio of 1 or more would flag every pass: a one-line error naming the key.
+    with pytest.raises(ScenarioError, match="planner.breakthrough_ratio"):
+        build_trial(load_scenario(overrides=["simulation.progress=false",
+                                             "planner.breakthrough_ratio=1.5"]))
 
 
 def test_image_force_needs_a_fitted_checkpoint(tmp_path: Path):
