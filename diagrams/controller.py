@@ -38,6 +38,7 @@ from craniodrill.diagrams.scenario import (
     Scenario,
     ScenarioError,
     breakthrough_ratio_for,
+    damper_reads_image,
     max_residual_for,
     touch_level_for,
 )
@@ -54,8 +55,8 @@ from craniodrill.systems.supervisor import Supervisor
 from craniodrill.systems.z_planner import ZPlanner
 
 BLOCKS = (
-    "image_completion", "force_completion", "fusion", "breakthrough", "plane_fit", "z_planner",
-    "spline", "ik", "supervisor",
+    "image_completion", "force_completion", "fusion", "image_bar", "breakthrough", "plane_fit",
+    "z_planner", "spline", "ik", "supervisor",
 )
 
 
@@ -292,6 +293,10 @@ def add_controller(
     offset = {name: k * stage_offset_s for name, k in
               (("fusion", 1), ("plane_fit", 2), ("z_planner", 2), ("spline", 3), ("ik", 4))}
     fusion = block("fusion", lambda: make_fusion(scenario, force_model, offset["fusion"]))
+    # planner.damper_estimate: image: the image's bar, as fusion gives it without force.
+    image_bar = (block("image_bar", lambda: make_fusion(scenario, None, offset["fusion"]))
+                 if with_force and damper_reads_image(scenario) else None)
+    planning_c = (image_bar if image_bar is not None else fusion).GetOutputPort("c")
     plane_fit = block(
         "plane_fit",
         lambda: PlaneFit(
@@ -365,9 +370,11 @@ def add_controller(
             connect(sources["force_sensor.sample_time"], force_completion, "sample_time")
         for port in ("c_force", "c_force_valid", "drill_index"):
             connect(force_completion.GetOutputPort(port), fusion, port)
-    connect(fusion.GetOutputPort("c"), plane_fit, "c")
+    if image_bar is not None:
+        connect(image_completion.GetOutputPort("c_image"), image_bar, "c_image")
+    connect(planning_c, plane_fit, "c")
     connect(z_planner.GetOutputPort("z_points"), plane_fit, "z_points")
-    connect(fusion.GetOutputPort("c"), z_planner, "c")
+    connect(planning_c, z_planner, "c")
     connect(plane_fit.GetOutputPort("o_z"), z_planner, "o_z")
     if breakthrough is not None:
         connect(external("force_sensor.force"), breakthrough, "force")
@@ -398,6 +405,7 @@ def add_controller(
         "image_completion": image_completion,
         **({"force_completion": force_completion} if force_completion is not None else {}),
         "fusion": fusion,
+        **({"image_bar": image_bar} if image_bar is not None else {}),
         **({"breakthrough": breakthrough} if breakthrough is not None else {}),
         "plane_fit": plane_fit,
         "z_planner": z_planner, "spline": spline, "ik": ik, "supervisor": supervisor,

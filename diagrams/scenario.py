@@ -117,8 +117,8 @@ class PlannerConfig:
     # the paper's rule) or first_touch (their heights when first seen touched).
     plane_fit_heights: str = "current"
     # No plane when the touched points scatter about it by more than this (RMS), m ...
-    # Negative: max_residual_for(mode): 10 um for the oracle and the image network, 25 um
-    # with the force fused in, whose lift makes the touched points descend unevenly.
+    # Negative: max_residual_for(planning_mode): 10 um for the oracle and the image's bar,
+    # 25 um for the fused c, whose lift makes the touched points descend unevenly.
     plane_fit_max_residual: float = -1.0
     # ... and only untouched points this close (along the circle) to a touched one move
     # onto it, rad (a negative value: no limit).
@@ -143,6 +143,13 @@ class PlannerConfig:
     # between two through points are held too (the burr there presses what they opened).
     breakthrough_min_completion: float = 0.7
     breakthrough_fill_gap: int = 3
+    # Which estimate the damper and plane fitting read with the force fused in: fused
+    # (the paper's c) or image (the image's own bar, up-sampled and never decreasing, as
+    # in image + plane fitting); the fused c still drives the stop criterion and the
+    # hold, and is what is logged. Eggs 19/20 and 20/20 with the membrane untouched and
+    # a minute faster, against 19/20 and 20/20 with fused (README, The damper reads the
+    # image). Mice: fused (KIND_DEFAULTS).
+    damper_estimate: str = "image"
 
 
 @dc.dataclass
@@ -247,30 +254,45 @@ class Scenario:
 TOUCH_LEVEL_BY_MODE: dict[str, float] = {"oracle": 0.0, "image": 0.05, "image_force": 0.05}
 
 
-def _or_mode_default(value: float, defaults: dict[str, float], scenario: Scenario) -> float:
-    """``value``, or the perception mode's entry of ``defaults`` when it is negative."""
-    return value if value >= 0 else defaults[scenario.perception.mode]
+def damper_reads_image(scenario: Scenario) -> bool:
+    """Whether the damper and plane fitting read the image's bar rather than the fused c
+    (``planner.damper_estimate: image`` with the force fused in)."""
+    return (scenario.perception.mode == "image_force"
+            and scenario.planner.damper_estimate == "image")
+
+
+def _or_mode_default(value: float, defaults: dict[str, float], mode: str) -> float:
+    """``value``, or ``defaults[mode]`` when it is negative."""
+    return value if value >= 0 else defaults[mode]
+
+
+def planning_mode(scenario: Scenario) -> str:
+    """The mode of the estimate the damper and plane fitting read: the perception mode,
+    or ``image`` where they read the image's bar (``damper_reads_image``)."""
+    return "image" if damper_reads_image(scenario) else scenario.perception.mode
 
 
 def touch_level_for(scenario: Scenario) -> float:
     """``planner.plane_fit_touch_level``, or the mode's default when it is negative."""
     return _or_mode_default(scenario.planner.plane_fit_touch_level, TOUCH_LEVEL_BY_MODE,
-                            scenario)
+                            planning_mode(scenario))
 
 
-# plane_fit_max_residual < 0 resolves per mode. 10 um guards tight mouse skulls, whose ring
-# is not planar (plane_fit.py). With the force fused in, the LSTM lifts c for the 80
-# points ahead of the drill (fusion.py), so the touched points stop descending in chunks
-# and scatter 14-18 um RMS about a plane even on an egg (3-4 um with the image alone,
-# egg seed 1, 2026-12-13): at 10 um plane fitting declined all trial and the full system
-# lost the plane's head start. 25 um: full-system eggs 11/20 against 9/20 (README).
+# plane_fit_max_residual < 0 resolves per mode of the estimate plane fitting reads
+# (planning_mode: the image's where the damper reads the image's bar). 10 um guards
+# tight mouse skulls, whose ring is not planar (plane_fit.py). With the force fused in,
+# the LSTM lifts c for the 80 points ahead of the drill (fusion.py), so the touched
+# points stop descending in chunks and scatter 14-18 um RMS about a plane even on an egg
+# (3-4 um with the image alone, egg seed 1, 2026-12-13): at 10 um plane fitting declined
+# all trial and the full system lost the plane's head start. 25 um: full-system eggs
+# 11/20 against 9/20 (README).
 MAX_RESIDUAL_BY_MODE: dict[str, float] = {"oracle": 10e-6, "image": 10e-6, "image_force": 25e-6}
 
 
 def max_residual_for(scenario: Scenario) -> float:
     """``planner.plane_fit_max_residual`` (m), or the mode's default when it is negative."""
     return _or_mode_default(scenario.planner.plane_fit_max_residual, MAX_RESIDUAL_BY_MODE,
-                            scenario)
+                            planning_mode(scenario))
 
 
 # breakthrough_ratio < 0 resolves per mode: on (0.5) where the force is in the loop. On
@@ -283,7 +305,7 @@ BREAKTHROUGH_RATIO_BY_MODE: dict[str, float] = {"oracle": 0.0, "image": 0.0, "im
 def breakthrough_ratio_for(scenario: Scenario) -> float:
     """``planner.breakthrough_ratio``, or the mode's default when it is negative; 0 is off."""
     return _or_mode_default(scenario.planner.breakthrough_ratio, BREAKTHROUGH_RATIO_BY_MODE,
-                            scenario)
+                            scenario.perception.mode)
 
 
 # Keys whose values come from a fixed set.
@@ -291,6 +313,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "specimen.kind": ("egg", "mouse"),
     "perception.mode": ("image", "image_force", "oracle"),
     "planner.plane_fit_heights": ("current", "first_touch"),
+    "planner.damper_estimate": ("fused", "image"),
     "hardware.camera_source": ("lcm", "capture"),
     "hardware.camera_compression": ("jpeg", "zlib", "none"),
     "hardware.command_stream": ("process", "diagram"),
@@ -323,8 +346,12 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         # where the thrust per unit of descent also falls at points far from through
         # (replayed on the mouse sweeps' logs: 260 of 1744 flags at true completion below 0.7,
         # eggs 10 of 2290).
+        # The damper reads the fused c (the paper's rule): the LSTM's lifts of points
+        # being cut slow their descent on thin bone; on the image's bar the full system
+        # got 10/20 on seeds 0-19 against 14/20, with 4 observer stops (README, The
+        # damper reads the image).
         "planner": {"plane_fit_min_arc": math.pi, "stop_fraction": 0.95,
-                    "breakthrough_ratio": 0.0},
+                    "breakthrough_ratio": 0.0, "damper_estimate": "fused"},
     },
 }
 

@@ -80,6 +80,45 @@ def test_image_force_controller_wires_force_into_fusion(tmp_path: Path):
     assert not through.any() and log["through"][1].shape == (samples, scenario.planner.n)
 
 
+def test_the_damper_can_read_the_image_while_the_stop_reads_fusion(tmp_path: Path):
+    """planner.damper_estimate=image: z_planner and plane_fit read the image's bar (an
+    image-only fusion block), the supervisor and the hold the fused c."""
+    weights = untrained_checkpoint(tmp_path / "force.pt", {"a": -8.0, "b": 80.0, "split": "val"},
+                                   force_blind_level=0.7)
+    scenario = load_scenario(overrides=[
+        "perception.mode=image_force", f"perception.force_weights={weights}",
+        "planner.damper_estimate=image", "simulation.progress=false",
+        "simulation.max_time_s=17",
+    ])
+    trial = build_trial(scenario)
+    systems = trial.controller.systems
+    assert "image_bar" in systems and "breakthrough" in systems
+    simulator = Simulator(trial.diagram)
+    root = simulator.get_mutable_context()
+    simulator.AdvanceTo(16.5)  # the force window is full: fusion now mixes in c_force
+
+    def value(block: str, port: str) -> np.ndarray:
+        system = systems[block]
+        return system.GetInputPort(port).Eval(system.GetMyContextFromRoot(root))
+
+    bar = systems["image_bar"].GetOutputPort("c").Eval(
+        systems["image_bar"].GetMyContextFromRoot(root))
+    fused = systems["fusion"].GetOutputPort("c").Eval(
+        systems["fusion"].GetMyContextFromRoot(root))
+    np.testing.assert_array_equal(value("z_planner", "c"), bar)
+    np.testing.assert_array_equal(value("plane_fit", "c"), bar)
+    np.testing.assert_array_equal(value("supervisor", "c"), fused)
+    np.testing.assert_array_equal(value("breakthrough", "c"), fused)
+    # The bar is fusion without force: both read the same image, and the force only adds.
+    np.testing.assert_array_equal(value("image_bar", "c_image"), value("fusion", "c_image"))
+    assert np.all(fused >= bar - 1e-12) and np.any(fused > bar)
+    # The fused c is left out where the force is: image mode has one estimate, no bar.
+    image_only = build_trial(load_scenario(overrides=[
+        "perception.mode=image", "planner.damper_estimate=image",
+        "simulation.progress=false"]))
+    assert "image_bar" not in image_only.controller.systems
+
+
 def test_the_breakthrough_hold_is_left_out_where_it_is_off():
     for overrides in (["perception.mode=image"], ["specimen.kind=mouse"],
                       ["planner.breakthrough_ratio=0"]):

@@ -9,9 +9,12 @@ import pytest
 from craniodrill.diagrams.scenario import (
     Scenario,
     ScenarioError,
+    breakthrough_ratio_for,
+    damper_reads_image,
     default_scenario_yaml,
     load_scenario,
     max_residual_for,
+    planning_mode,
     touch_level_for,
 )
 
@@ -147,6 +150,28 @@ def test_plane_fit_max_residual_follows_the_estimate_unless_set():
     # The oracle and the image network: 10 um. The force's uneven lift: 25 um.
     assert bound("perception.mode=oracle") == 10e-6
     assert bound("perception.mode=image") == 10e-6
-    assert bound("perception.mode=image_force") == 25e-6
+    assert bound("perception.mode=image_force", "planner.damper_estimate=fused") == 25e-6
     assert bound("perception.mode=image_force", "planner.plane_fit_max_residual=1e-5") == 1e-5
     assert bound("perception.mode=oracle", "planner.plane_fit_max_residual=0") == 0.0
+    # Where the damper reads the image's bar, plane fitting sees the image's even descent.
+    assert bound("perception.mode=image_force", "planner.damper_estimate=image") == 10e-6
+    assert bound("perception.mode=image", "planner.damper_estimate=fused") == 10e-6
+    # The defaults: eggs read the image's bar, mice the fused c.
+    assert bound() == 10e-6 and bound("specimen.kind=mouse") == 25e-6
+
+
+def test_the_damper_estimate_moves_the_planner_defaults_but_not_the_hold():
+    image = load_scenario(overrides=["perception.mode=image_force",
+                                     "planner.damper_estimate=image"])
+    fused = load_scenario(overrides=["perception.mode=image_force",
+                                     "planner.damper_estimate=fused"])
+    assert damper_reads_image(image) and not damper_reads_image(fused)
+    assert planning_mode(image) == "image" and planning_mode(fused) == "image_force"
+    # The hold reads the force, whichever estimate the damper reads.
+    assert breakthrough_ratio_for(image) == breakthrough_ratio_for(fused) == 0.5
+    # Without the force there is only the image's estimate.
+    only_image = load_scenario(overrides=["perception.mode=image",
+                                          "planner.damper_estimate=image"])
+    assert not damper_reads_image(only_image) and planning_mode(only_image) == "image"
+    with pytest.raises(ScenarioError, match="planner.damper_estimate"):
+        load_scenario(overrides=["planner.damper_estimate=force"])
