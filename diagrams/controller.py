@@ -3,9 +3,11 @@
 ``add_controller(builder, scenario, sources, start)`` adds every block to any
 DiagramBuilder, each under its DESIGN.md name (``image_completion``, ``force_completion``
 (``perception.mode: image_force`` only), ``fusion``, ``plane_fit``, ``z_planner``,
-``spline``, ``ik``, ``supervisor``; and ``breakthrough`` where
-``planner.breakthrough_ratio`` resolves above 0: by default eggs in ``image_force``),
-and connects them by port name.
+``spline``, ``ik``, ``supervisor``; ``breakthrough`` where
+``planner.breakthrough_ratio`` resolves above 0: by default eggs in ``image_force``; and
+``image_bar``, a ``fusion`` without force, where ``planner.damper_estimate: image`` with
+the force fused in, by default eggs: then ``plane_fit`` and ``z_planner`` read its c
+and the supervisor and ``breakthrough`` the fused one), and connects them by port name.
 ``sources`` maps the signals the controller reads to output ports of whatever
 is outside it — the simulated or the hardware station and, in simulation, the world:
 
