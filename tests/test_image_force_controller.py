@@ -112,7 +112,7 @@ def test_the_damper_can_read_the_image_while_the_stop_reads_fusion(tmp_path: Pat
     # The bar is fusion without force: both read the same image, and the force only adds.
     np.testing.assert_array_equal(value("image_bar", "c_image"), value("fusion", "c_image"))
     assert np.all(fused >= bar - 1e-12) and np.any(fused > bar)
-    # The fused c is left out where the force is: image mode has one estimate, no bar.
+    # Without the force there is one estimate: image mode has no bar.
     image_only = build_trial(load_scenario(overrides=[
         "perception.mode=image", "planner.damper_estimate=image",
         "simulation.progress=false"]))
