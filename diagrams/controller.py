@@ -297,7 +297,7 @@ def add_controller(
     fusion = block("fusion", lambda: make_fusion(scenario, force_model, offset["fusion"]))
     # planner.damper_estimate: image: the image's bar, as fusion gives it without force.
     image_bar = (block("image_bar", lambda: make_fusion(scenario, None, offset["fusion"]))
-                 if with_force and damper_reads_image(scenario) else None)
+                 if damper_reads_image(scenario) else None)
     planning_c = (image_bar if image_bar is not None else fusion).GetOutputPort("c")
     plane_fit = block(
         "plane_fit",
